@@ -1,0 +1,218 @@
+"""Height compression: four encoder feature maps -> one feature vector per step of columns.
+
+Both modules map the ResNet block features (see ``backbone.py``)::
+
+    [f1 (B, C1, H/4, W/4), f2 (B, C2, H/8, W/8), f3 (B, C3, H/16, W/16), f4 (B, C4, H/32, W/32)]
+        -> (B, out_channels, S)      S = W / step_cols steps (256 at W = 1024, step_cols = 4)
+
+and work for any input height that is a multiple of 32. Every width operation wraps
+around (the panorama is a loop), so rolling the image by 32 k columns rolls the output
+by 32 k / step_cols steps.
+
+* :class:`HCM` is HorizonNet's height compression (Sun et al. 2019), the ablation baseline:
+  it reshapes channel and height together and has ~45 M parameters with ResNet-50.
+* :class:`CPHC` is U2RLE's Channel-Preserving Height Compression. The paper gives only
+  "convolution, pooling over height, up-sampling in width, 256 x 1 x 256 per block,
+  concatenated"; the layers below are our design (reasons in the class docstring).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from u2rle.model.backbone import WrapConv2d, wrap_pad_width
+
+
+def resize_width_circular(x: torch.Tensor, out_w: int) -> torch.Tensor:
+    """Resize the width of ``(B, C, h, w)`` or ``(B, C, w)`` to ``out_w``, wrapping around.
+
+    Up-sampling (``out_w = k w``) is linear interpolation on a one-column circular pad,
+    so the first and last columns interpolate towards each other, not towards a border;
+    down-sampling (``w = k out_w``) is an average over groups of ``k`` columns.
+    Only integer factors are supported (all ResNet feature widths are W / 2^n).
+    """
+    w = x.shape[-1]
+    if out_w == w:
+        return x
+    squeeze = x.dim() == 3
+    if squeeze:
+        x = x.unsqueeze(2)  # (B, C, 1, w)
+    if out_w > w and out_w % w == 0:
+        k = out_w // w
+        x = wrap_pad_width(x, 1)  # (B, C, h, w + 2)
+        x = F.interpolate(x, size=(x.shape[2], (w + 2) * k), mode="bilinear", align_corners=False)
+        x = x[..., k:-k]  # (B, C, h, out_w): drop the pad's k columns each side
+    elif w > out_w and w % out_w == 0:
+        x = F.avg_pool2d(x, kernel_size=(1, w // out_w))  # (B, C, h, out_w)
+    else:
+        raise ValueError(f"cannot resize width {w} to {out_w}: only integer factors are supported")
+    return x.squeeze(2) if squeeze else x
+
+
+# ----------------------------------------------------------------------------- HCM
+
+
+class ConvCompressH(nn.Sequential):
+    """3x3 conv with stride (2, 1) -> BN -> ReLU: ``(B, Cin, h, w) -> (B, Cout, ceil(h/2), w)``."""
+
+    def __init__(self, in_c: int, out_c: int) -> None:
+        super().__init__(
+            WrapConv2d(in_c, out_c, 3, stride=(2, 1), padding=1),
+            nn.BatchNorm2d(out_c),
+            nn.ReLU(inplace=True),
+        )
+
+
+class HCMBranch(nn.Module):
+    """One HCM block branch: ``(B, c, h, w) -> (B, (c / out_scale) * ref_h, out_w)``.
+
+    Four height-halving convolutions (channels c -> c/2 -> c/2 -> c/4 -> c/out_scale),
+    then the height is resized to ``ref_h`` (the height this block reaches for the
+    reference input height, 8/4/2/1 at 512 px) and width to ``out_w``, then channel and
+    height are reshaped together.
+    """
+
+    def __init__(self, in_c: int, out_c: int, ref_h: int) -> None:
+        super().__init__()
+        self.ref_h = ref_h
+        self.layers = nn.Sequential(
+            ConvCompressH(in_c, in_c // 2),
+            ConvCompressH(in_c // 2, in_c // 2),
+            ConvCompressH(in_c // 2, in_c // 4),
+            ConvCompressH(in_c // 4, out_c),
+        )
+
+    def forward(self, x: torch.Tensor, out_w: int) -> torch.Tensor:
+        x = self.layers(x)  # (B, c', ceil(h / 16), w)
+        # HorizonNet only runs at 512 x 1024. To keep the reshape below (and the LSTM
+        # input size) independent of the input height, resize the compressed height to
+        # its 512-input value: average over rows for taller inputs, repeat rows for
+        # shorter ones. At the reference height this is the identity.
+        if x.shape[2] != self.ref_h:
+            x = F.adaptive_avg_pool2d(x, (self.ref_h, x.shape[3]))  # (B, c', ref_h, w)
+        x = resize_width_circular(x, out_w)  # (B, c', ref_h, out_w)
+        return x.reshape(x.shape[0], -1, out_w)  # (B, c' * ref_h, out_w)
+
+
+class HCM(nn.Module):
+    """HorizonNet's height compression module.
+
+    Args:
+        in_channels: the four block channel counts (C1..C4).
+        ref_height: input image height the per-block output heights are fixed at
+            (512 -> 8, 4, 2, 1 rows for blocks 1..4).
+        out_scale: channel divisor of each branch (8 in HorizonNet).
+
+    Shapes: four features (see the module docstring) -> ``(B, sum_k C_k / out_scale * h_k, S)``,
+    1024 channels with ResNet-50.
+    """
+
+    def __init__(self, in_channels: Sequence[int], ref_height: int = 512, out_scale: int = 8) -> None:
+        super().__init__()
+        if ref_height % 512 != 0:
+            raise ValueError(f"hcm_ref_height must be a multiple of 512, got {ref_height}")
+        strides = (4, 8, 16, 32)
+        # Four stride-2 halvings after the encoder stride s: ref_height / s / 16 rows.
+        ref_hs = [ref_height // s // 16 for s in strides]
+        self.branches = nn.ModuleList(
+            HCMBranch(c, c // out_scale, h) for c, h in zip(in_channels, ref_hs, strict=True)
+        )
+        self.out_channels = sum(c // out_scale * h for c, h in zip(in_channels, ref_hs, strict=True))
+
+    def forward(self, feats: Sequence[torch.Tensor], out_w: int) -> torch.Tensor:
+        return torch.cat([b(f, out_w) for b, f in zip(self.branches, feats, strict=True)], dim=1)  # (B, C, S)
+
+
+# ---------------------------------------------------------------------------- CPHC
+
+
+class CPHCBranch(nn.Module):
+    """One CPHC block branch: ``(B, c, h, w) -> (B, out_c, out_w)``; height pooled, never reshaped.
+
+    1. (block 1 only) 2x1 average pooling in height: halves the cost of step 2 on the
+       largest map, where rows are 4 image pixels apart and highly redundant.
+    2. ``reduce``: 1x1 conv c -> mid, BN, ReLU. The only per-pixel dense layer; 1x1 keeps
+       it cheap on 2-D maps (a 3x3 here would cost 9x more).
+    3. ``attn``: 3x3 wrap-padded conv mid -> G logits per pixel (tiny: G outputs) that sees
+       the vertical context a boundary needs; softmax over height gives G attention maps
+       per column. Each head pools its own mid / G channels (channel-preserving: channel
+       j of the output is a weighted mean of channel j over the rows of that column).
+    4. Max over height of all mid channels, as a second, peak-sensitive summary.
+    5. Per head, the attention-weighted mean of the row coordinate (a soft-argmax):
+       pooling discards *where* in the column a feature was, which is exactly what the
+       heads must output (a boundary latitude), so the attention hands it on explicitly.
+       The coordinate is latitude / (pi/2), in [-1, 1], same for every input height.
+    6. ``fuse``: 1x1 conv over [attn-pooled mid, max-pooled mid, G coordinates] -> out_c,
+       BN, ReLU, on the 1-row map (almost free), then wrap-aware width up-sampling to S.
+    """
+
+    def __init__(self, in_c: int, mid_c: int, out_c: int, heads: int, pool_height: int = 1) -> None:
+        super().__init__()
+        if mid_c % heads != 0:
+            raise ValueError(f"cphc_mid_channels ({mid_c}) must be divisible by cphc_heads ({heads})")
+        self.heads = heads
+        self.pool_height = pool_height
+        self.reduce = nn.Sequential(nn.Conv2d(in_c, mid_c, 1, bias=False), nn.BatchNorm2d(mid_c), nn.ReLU(inplace=True))
+        self.attn = WrapConv2d(mid_c, heads, 3, padding=1)
+        self.fuse = nn.Sequential(
+            nn.Conv1d(2 * mid_c + heads, out_c, 1, bias=False), nn.BatchNorm1d(out_c), nn.ReLU(inplace=True)
+        )
+        nn.init.zeros_(self.attn.weight)  # start as plain mean pooling over height
+        nn.init.zeros_(self.attn.bias)
+
+    def forward(self, x: torch.Tensor, out_w: int) -> torch.Tensor:
+        if self.pool_height > 1:
+            x = F.avg_pool2d(x, kernel_size=(self.pool_height, 1))  # (B, c, h / p, w)
+        x = self.reduce(x)  # (B, mid, h, w)
+        b, c, h, w = x.shape
+        # Softmax in float32: bf16 logits would quantise the attention weights.
+        a = torch.softmax(self.attn(x).float(), dim=2)  # (B, G, h, w)
+        xg = x.reshape(b, self.heads, c // self.heads, h, w)  # (B, G, mid / G, h, w)
+        pooled = (xg * a.unsqueeze(2).to(x.dtype)).sum(dim=3).reshape(b, c, w)  # (B, mid, w)
+        peak = x.amax(dim=2)  # (B, mid, w)
+        # Row centres as latitude / (pi / 2): +1 at the top, -1 at the bottom
+        # (u2rle.geometry.row_to_lat's convention, divided by pi / 2).
+        rows = 1.0 - 2.0 * (torch.arange(h, device=x.device, dtype=torch.float32) + 0.5) / h  # (h,)
+        coord = (a * rows.view(1, 1, h, 1)).sum(dim=2)  # (B, G, w)
+        y = torch.cat([pooled, peak, coord.to(pooled.dtype)], dim=1)  # (B, 2 mid + G, w)
+        y = self.fuse(y)  # (B, out_c, w)
+        return resize_width_circular(y, out_w)  # (B, out_c, S)
+
+
+class CPHC(nn.Module):
+    """Channel-Preserving Height Compression (U2RLE, our layer design).
+
+    Args:
+        in_channels: the four block channel counts (C1..C4).
+        out_channels: channels per block (256 in the paper, 1024 in all).
+        mid_channels: channels after the 1x1 reduction, before height pooling.
+        heads: attention heads over height per block.
+
+    Shapes: four features (see the module docstring) -> ``(B, 4 out_channels, S)``.
+
+    Why this design: the paper's point is not to fold height into channels (HCM's
+    reshape ties each channel group to one fixed band of rows, costs ~45 M parameters
+    and only works at one input height). Pooling over height per channel keeps channel
+    meanings intact and is height-agnostic. The dense work is one 1x1 reduction per block
+    (~1.5 GMAC at 512 x 1024 with ResNet-50, versus ~25 GMAC for HCM), so two CPHC models
+    cost little more than two encoders; learned attention chooses the rows that matter in
+    each column (the wall boundaries), max-pooling keeps sharp peaks, and the soft-argmax
+    coordinate restores the vertical position that pooling would otherwise lose.
+    """
+
+    def __init__(
+        self, in_channels: Sequence[int], out_channels: int = 256, mid_channels: int = 128, heads: int = 4
+    ) -> None:
+        super().__init__()
+        pools = (2, 1, 1, 1)  # 2x1 height pooling on block 1 only (see CPHCBranch)
+        self.branches = nn.ModuleList(
+            CPHCBranch(c, mid_channels, out_channels, heads, p) for c, p in zip(in_channels, pools, strict=True)
+        )
+        self.out_channels = out_channels * len(self.branches)
+
+    def forward(self, feats: Sequence[torch.Tensor], out_w: int) -> torch.Tensor:
+        return torch.cat([b(f, out_w) for b, f in zip(self.branches, feats, strict=True)], dim=1)  # (B, 4 out_c, S)
