@@ -1,0 +1,504 @@
+"""Train one U2RLE stage.
+
+    u2rle train --stage initial --data synthetic:n=2000,seed=0 --width 512 \\
+        --backbone resnet50 --compression cphc --epochs 20 --batch-size 8 --out runs/initial
+    u2rle train --config train.yaml --set loss.nu=3 --set optim.lr=3e-4 --out runs/refine
+    u2rle train ... --out runs/refine --resume        # continue where it stopped
+
+The run folder gets ``config.yaml`` (the resolved config), ``metrics.json`` (per-epoch
+training and validation metrics), ``last.pt`` (written every epoch, atomically) and
+``best.pt`` (the epoch with the best validation ``select_metric``). Resuming restores the
+model, optimiser, epoch and random-number state of ``last.pt``, so a resumed run gives
+the same weights as an uninterrupted one (on CPU, where kernels are deterministic).
+
+The library function :func:`train` takes an optional ``report(metrics, checkpoint_path)``
+callable, called after each epoch; the sweep pipeline passes its tracker through it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from u2rle import __version__
+from u2rle.config import from_dict, save_config, to_dict
+from u2rle.data import open_spec
+from u2rle.data.augment import AugmentConfig
+from u2rle.data.targets import LayoutTargets
+from u2rle.losses import initial_loss, refine_loss
+from u2rle.model import ModelConfig, build_model, load_backbone_weights
+from u2rle.runtime import autocast_context, code_revision, resolve_device, seed_everything
+
+__all__ = [
+    "LossConfig",
+    "AugmentSection",
+    "OptimConfig",
+    "TrainConfig",
+    "TrainResult",
+    "TrainingDiverged",
+    "train",
+    "save_checkpoint",
+    "load_checkpoint",
+    "model_from_checkpoint",
+]
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = 1
+
+
+# --------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss weights and switches (paper defaults lambda = 10, nu = 5).
+
+    ``floor_loss``: ``"nll"`` (the initial stage's uncertainty loss) or ``"l1"`` (the
+    "without uncertainty" ablation). ``distance_aware``: the refinement stage's
+    depth-weighted floor loss, or plain L1 (ablation). Unused switches are ignored by
+    the other stage.
+    """
+
+    lam: float = 10.0
+    nu: float = 5.0
+    floor_loss: str = "nll"
+    distance_aware: bool = True
+
+    def __post_init__(self) -> None:
+        if self.floor_loss not in ("nll", "l1"):
+            raise ValueError(f"floor_loss must be 'nll' or 'l1', got {self.floor_loss!r}")
+        if self.lam < 0 or self.nu < 0:
+            raise ValueError("lam and nu must be non-negative")
+
+
+@dataclass(frozen=True)
+class AugmentSection:
+    """Augmentation switches; ``stretch_*`` left ``None`` take the stage's paper default
+    (initial: two-way ``U(1, 2)``; refinement: outward ``U(1, 2.5)``)."""
+
+    enabled: bool = True
+    flip: bool = True
+    roll: bool = True
+    gamma: bool = True
+    stretch: str | None = None
+    stretch_min: float | None = None
+    stretch_max: float | None = None
+
+    def build(self, stage: str) -> AugmentConfig | None:
+        if not self.enabled:
+            return None
+        base = AugmentConfig.for_stage(stage)
+        return AugmentConfig(
+            flip=self.flip,
+            roll=self.roll,
+            gamma=self.gamma,
+            gamma_max=base.gamma_max,
+            stretch=self.stretch or base.stretch,
+            stretch_min=base.stretch_min if self.stretch_min is None else self.stretch_min,
+            stretch_max=base.stretch_max if self.stretch_max is None else self.stretch_max,
+        )
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Adam (0.9, 0.999) as in the paper; batch 40 and 60 epochs are its ZInD settings."""
+
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 0.0
+    epochs: int = 60
+    batch_size: int = 40
+    grad_clip: float | None = 5.0
+    warmup_steps: int = 0
+    schedule: str = "constant"
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError("epochs and batch_size must be >= 1")
+        if self.schedule not in ("constant", "cosine"):
+            raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines one stage's training run (see ``u2rle train --help``).
+
+    ``data`` / ``val_data`` are data specs (``synthetic:n=2000,seed=0``, ``zind:PATH``,
+    ``horizonnet:PATH``); the train split is opened with ``split=train`` and, when
+    ``val_data`` is empty, validation uses the same spec with ``split=val``.
+    """
+
+    stage: str = "initial"
+    data: str = "synthetic:n=2000,seed=0"
+    val_data: str | None = None
+    width: int = 1024
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    augment: AugmentSection = field(default_factory=AugmentSection)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    precision: str = "fp32"
+    channels_last: bool = False
+    device: str = "auto"
+    workers: int = 2
+    seed: int = 0
+    max_train_samples: int | None = None
+    max_val_samples: int | None = None
+    select_metric: str = "depth_err_mean"
+    backbone_weights: str | None = None
+    log_every: int = 10
+
+    def __post_init__(self) -> None:
+        if self.stage not in ("initial", "refine"):
+            raise ValueError(f"stage must be 'initial' or 'refine', got {self.stage!r}")
+        if self.model.stage != self.stage:
+            object.__setattr__(self, "model", dataclasses.replace(self.model, stage=self.stage))
+        if self.width % 32 or self.width < 128:
+            raise ValueError(f"width must be a multiple of 32 and >= 128, got {self.width}")
+        if self.precision not in ("fp32", "bf16", "fp16"):
+            raise ValueError(f"precision must be 'fp32', 'bf16' or 'fp16', got {self.precision!r}")
+        if self.workers < 0:
+            raise ValueError("workers must be >= 0")
+
+    def identity(self) -> dict[str, Any]:
+        """The fields that determine the trained weights (not where or how fast)."""
+        d = to_dict(self)
+        for k in ("device", "workers", "log_every"):
+            d.pop(k)
+        return d
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite; the last good checkpoint is left intact."""
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    best_checkpoint: Path
+    last_checkpoint: Path
+    best_epoch: int
+    best_score: float
+    history: list[dict[str, Any]]
+
+
+# --------------------------------------------------------------------------------------
+# Checkpoints
+# --------------------------------------------------------------------------------------
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _rng_state() -> dict[str, Any]:
+    np_state = np.random.get_state()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), int(np_state[2]), int(np_state[3]),
+                  float(np_state[4])],
+        "python": [list(x) if isinstance(x, tuple) else x for x in random.getstate()],
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n[0], n[1].numpy().astype(np.uint32), n[2], n[3], n[4]))
+    p = state["python"]
+    random.setstate((p[0], tuple(p[1]), p[2]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save_checkpoint(path: Path, model: torch.nn.Module, cfg: TrainConfig, *, optimizer=None, epoch: int = 0,
+                    step: int = 0, metrics: dict | None = None, history: list | None = None,
+                    best: dict | None = None) -> Path:
+    """A self-describing checkpoint: config, weights, code revision, metrics (+ run state)."""
+    ckpt = {
+        "format": CHECKPOINT_FORMAT,
+        "u2rle_version": __version__,
+        "code_revision": code_revision(),
+        "config": to_dict(cfg),
+        "model_config": to_dict(cfg.model),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "epoch": int(epoch),
+        "step": int(step),
+        "metrics": _jsonable(metrics or {}),
+        "history": _jsonable(history or []),
+        "best": _jsonable(best or {}),
+    }
+    if optimizer is not None:
+        ckpt["optimizer"] = optimizer.state_dict()
+        ckpt["rng"] = _rng_state()
+    _atomic_torch_save(ckpt, Path(path))
+    return Path(path)
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load a checkpoint safely (``weights_only=True``); errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure is a bad file
+        raise ValueError(f"{path}: not a loadable u2rle checkpoint ({exc})") from exc
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "model_config" not in ckpt:
+        raise ValueError(f"{path}: not a u2rle checkpoint (no state_dict/model_config)")
+    return ckpt
+
+
+def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict]:
+    """Rebuild the network from the checkpoint's own config and load its weights (eval mode)."""
+    ckpt = load_checkpoint(path)
+    mcfg = from_dict(ModelConfig, ckpt["model_config"], f"{path}: model_config")
+    model = build_model(mcfg)
+    missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
+    if missing or unexpected:
+        raise ValueError(f"{path}: weights do not match the architecture (missing {missing[:5]}, "
+                         f"unexpected {unexpected[:5]})")
+    return model.to(device).eval(), ckpt
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(_jsonable(obj), indent=2, allow_nan=True))
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------------------
+# The loop
+# --------------------------------------------------------------------------------------
+def _loader(ds: LayoutTargets, cfg: TrainConfig, shuffle: bool, epoch: int, device: torch.device) -> DataLoader:
+    gen = torch.Generator()
+    gen.manual_seed(cfg.seed * 1_000_003 + epoch)  # the epoch's sample order, independent of other RNG use
+    return DataLoader(
+        ds,
+        batch_size=cfg.optim.batch_size,
+        shuffle=shuffle,
+        num_workers=cfg.workers,
+        generator=gen,
+        drop_last=False,
+        pin_memory=device.type == "cuda",
+        persistent_workers=False,
+    )
+
+
+def _limit(samples, n: int | None):
+    if n is None or n >= len(samples):
+        return samples
+    return [samples[i] for i in range(n)]
+
+
+def _to_device(batch: dict[str, torch.Tensor], device: torch.device, channels_last: bool) -> dict[str, torch.Tensor]:
+    out = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+    img = out["image"].float().div_(255.0)  # (B, 3, H, W) in [0, 1]
+    out["image"] = img.contiguous(memory_format=torch.channels_last) if channels_last else img
+    return out
+
+
+def _loss(cfg: TrainConfig, pred: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]):
+    if cfg.stage == "initial":
+        return initial_loss(pred, batch, lam=cfg.loss.lam, floor_loss=cfg.loss.floor_loss)
+    return refine_loss(pred, batch, lam=cfg.loss.lam, nu=cfg.loss.nu, distance_aware=cfg.loss.distance_aware)
+
+
+def _lr_at(cfg: OptimConfig, step: int, total: int) -> float:
+    lr = cfg.lr
+    if cfg.warmup_steps and step < cfg.warmup_steps:
+        return lr * (step + 1) / cfg.warmup_steps
+    if cfg.schedule == "cosine":
+        t = min(1.0, (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps))
+        return lr * 0.5 * (1 + math.cos(math.pi * t))
+    return lr
+
+
+def train(
+    cfg: TrainConfig,
+    out_dir: str | Path,
+    resume: bool = False,
+    report: Callable[[dict[str, Any], Path], None] | None = None,
+    progress: bool = True,
+    keep_last: bool = True,
+) -> TrainResult:
+    """Train one stage; see the module docstring. Returns where the checkpoints are.
+
+    ``keep_last=False`` deletes ``last.pt`` once the run has finished (sweeps keep only
+    ``best.pt``; a run killed before the end still has its ``last.pt`` to resume from).
+
+    Raises:
+        TrainingDiverged: the loss became non-finite (``last.pt``/``best.pt`` untouched).
+    """
+    from u2rle.inference import evaluate_model  # late import: inference imports this module
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    last_path, best_path, metrics_path = out / "last.pt", out / "best.pt", out / "metrics.json"
+    device = resolve_device(cfg.device)
+    seed_everything(cfg.seed)
+
+    train_samples = _limit(open_spec(cfg.data, split="train"), cfg.max_train_samples)
+    # an explicit val_data spec is opened as written; otherwise the data spec's val split
+    val_samples = _limit(open_spec(cfg.val_data) if cfg.val_data else open_spec(cfg.data, split="val"),
+                         cfg.max_val_samples)
+    if len(train_samples) == 0:
+        raise ValueError(f"training data {cfg.data!r} has no samples")
+    log.info("stage %s: %d train / %d val samples at %dx%d on %s", cfg.stage, len(train_samples),
+             len(val_samples), cfg.width // 2, cfg.width, device)
+
+    model = build_model(cfg.model)
+    if cfg.backbone_weights:
+        load_backbone_weights(model, cfg.backbone_weights)
+    model.to(device)
+    if cfg.channels_last:
+        model.to(memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
+                                 weight_decay=cfg.optim.weight_decay)
+    scaler = torch.amp.GradScaler("cuda", enabled=cfg.precision == "fp16" and device.type == "cuda")
+
+    history: list[dict[str, Any]] = []
+    best: dict[str, Any] = {"epoch": -1, "score": math.inf}
+    start_epoch, step = 0, 0
+    if resume and last_path.is_file():
+        ckpt = load_checkpoint(last_path)
+        saved = ckpt["config"]
+        mine = cfg.identity()
+        diff = sorted(k for k in mine if json.dumps(saved.get(k), sort_keys=True) != json.dumps(mine[k], sort_keys=True))
+        if diff:
+            raise ValueError(f"{last_path}: cannot resume, the config differs in {diff}")
+        model.load_state_dict(ckpt["state_dict"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        _set_rng_state(ckpt["rng"])
+        start_epoch, step = int(ckpt["epoch"]) + 1, int(ckpt["step"])
+        history, best = list(ckpt["history"]), dict(ckpt["best"])
+        log.info("resumed from %s at epoch %d", last_path, start_epoch)
+    elif resume:
+        log.info("--resume: no %s yet, starting fresh", last_path)
+    save_config(cfg, out / "config.yaml")
+
+    train_ds = LayoutTargets(train_samples, cfg.width, cfg.augment.build(cfg.stage), seed=cfg.seed)
+    steps_per_epoch = math.ceil(len(train_ds) / cfg.optim.batch_size)
+    total_steps = steps_per_epoch * cfg.optim.epochs
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        tqdm = None
+
+    for epoch in range(start_epoch, cfg.optim.epochs):
+        t0 = time.perf_counter()
+        model.train()
+        train_ds.set_epoch(epoch)
+        loader = _loader(train_ds, cfg, shuffle=True, epoch=epoch, device=device)
+        sums: dict[str, float] = {}
+        n_batches, skipped, data_time, t_last = 0, 0, 0.0, time.perf_counter()
+        bar = tqdm(loader, desc=f"{cfg.stage} {epoch + 1}/{cfg.optim.epochs}", leave=False,
+                   disable=not progress) if tqdm else loader
+        for batch in bar:
+            data_time += time.perf_counter() - t_last
+            skipped += int(batch.pop("skipped").sum())
+            batch = _to_device(batch, device, cfg.channels_last)
+            for group in optimizer.param_groups:
+                group["lr"] = _lr_at(cfg.optim, step, total_steps)
+            with autocast_context(device, cfg.precision):
+                pred = model(batch["image"])
+            loss, parts = _loss(cfg, pred, batch)
+            if not torch.isfinite(loss):
+                raise TrainingDiverged(
+                    f"non-finite loss ({loss.item()}) at epoch {epoch + 1}, step {step} "
+                    f"(parts: { {k: float(v) for k, v in parts.items()} }); "
+                    f"the last good checkpoint is {last_path if last_path.exists() else 'none yet'}; "
+                    "try a lower optim.lr or fp32 precision")
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            if cfg.optim.grad_clip:
+                scaler.unscale_(optimizer)
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
+            scaler.step(optimizer)
+            scaler.update()
+            step += 1
+            n_batches += 1
+            sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
+            for k, v in parts.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            if tqdm and progress:
+                bar.set_postfix(loss=f"{sums['loss'] / n_batches:.4f}")
+            t_last = time.perf_counter()
+        train_time = time.perf_counter() - t0
+        record: dict[str, Any] = {"epoch": epoch + 1, "step": step, "lr": optimizer.param_groups[0]["lr"]}
+        record.update({f"train/{k}": v / max(1, n_batches) for k, v in sums.items()})
+        record["train/skipped_samples"] = skipped + len(train_ds.failures)
+        record["time/train_s"] = train_time
+        record["time/data_wait_s"] = data_time
+
+        t1 = time.perf_counter()
+        if len(val_samples):
+            val = evaluate_model(model, val_samples, cfg.width, batch_size=cfg.optim.batch_size,
+                                 device=device, precision=cfg.precision, channels_last=cfg.channels_last,
+                                 workers=cfg.workers, stage_loss=lambda p, b: _loss(cfg, p, b))
+            record.update({f"val/{k}": v for k, v in val.items() if isinstance(v, (int, float))})
+            if val.get("failed"):
+                record["val/failed"] = dict(val["failed"])
+        record["time/val_s"] = time.perf_counter() - t1
+        score = float(record.get(f"val/{cfg.select_metric}", record["train/loss"]))
+        improved = math.isfinite(score) and score < float(best["score"])
+        if improved:
+            best = {"epoch": epoch + 1, "score": score, "metric": cfg.select_metric}
+        record["best_epoch"] = best["epoch"]
+        history.append(record)
+
+        save_checkpoint(last_path, model, cfg, optimizer=optimizer, epoch=epoch, step=step, metrics=record,
+                        history=history, best=best)
+        if improved:
+            save_checkpoint(best_path, model, cfg, epoch=epoch, step=step, metrics=record, best=best)
+        _write_json(metrics_path, {"stage": cfg.stage, "select_metric": cfg.select_metric, "best": best,
+                                   "epochs": history})
+        log.info("epoch %d/%d: %s", epoch + 1, cfg.optim.epochs,
+                 ", ".join(f"{k}={v:.4g}" for k, v in record.items() if isinstance(v, float) and "/" in k
+                           and not k.startswith(("val/depth_count", "time"))))
+        if report is not None:
+            report(record, best_path if improved else last_path)
+
+    if not best_path.exists():  # no epoch ran here (resumed a finished run) or all scores NaN
+        if last_path.exists():
+            ckpt = load_checkpoint(last_path)
+            model.load_state_dict(ckpt["state_dict"])
+        save_checkpoint(best_path, model, cfg, epoch=len(history) - 1, step=step,
+                        metrics=history[-1] if history else {}, best=best)
+    _write_json(metrics_path, {"stage": cfg.stage, "select_metric": cfg.select_metric, "best": best,
+                               "epochs": history})
+    if not keep_last:  # a finished run needs only best.pt (last.pt holds the optimiser: 3x the size)
+        last_path.unlink(missing_ok=True)
+    return TrainResult(out, best_path, last_path, int(best["epoch"]), float(best["score"]), history)
