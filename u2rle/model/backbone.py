@@ -214,7 +214,9 @@ def load_backbone_weights(model_or_backbone: nn.Module, path: str | Path) -> nn.
     if encoder is None:
         encoder = getattr(model_or_backbone, "encoder", None)
         if not isinstance(encoder, ResNet):
-            raise TypeError(f"expected a ResNet or a module with a ResNet .encoder, got {type(model_or_backbone)}")
+            raise TypeError(
+                f"expected a ResNet or a module with a ResNet .encoder, got {type(model_or_backbone)}"
+            )
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"backbone weights file not found: {path}")

@@ -24,33 +24,53 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from u2rle.model.backbone import WrapConv2d, wrap_pad_width
+from u2rle.model.backbone import WrapConv2d
 
 
 def resize_width_circular(x: torch.Tensor, out_w: int) -> torch.Tensor:
     """Resize the width of ``(B, C, h, w)`` or ``(B, C, w)`` to ``out_w``, wrapping around.
 
-    Up-sampling (``out_w = k w``) is linear interpolation on a one-column circular pad,
-    so the first and last columns interpolate towards each other, not towards a border;
-    down-sampling (``w = k out_w``) is an average over groups of ``k`` columns.
-    Only integer factors are supported (all ResNet feature widths are W / 2^n).
+    Up-sampling (``out_w = k w``) is linear interpolation with ``align_corners=False``
+    sample positions in which column 0's left neighbour is column ``w - 1`` (so the two
+    ends interpolate towards each other, not towards a border); down-sampling
+    (``w = k out_w``) is an average over groups of ``k`` columns. Only integer factors
+    (all ResNet feature widths are W / 2^n). Built from rolls and weighted sums rather
+    than ``F.interpolate``, whose CUDA backward is not deterministic.
     """
     w = x.shape[-1]
     if out_w == w:
         return x
-    squeeze = x.dim() == 3
-    if squeeze:
-        x = x.unsqueeze(2)  # (B, C, 1, w)
     if out_w > w and out_w % w == 0:
         k = out_w // w
-        x = wrap_pad_width(x, 1)  # (B, C, h, w + 2)
-        x = F.interpolate(x, size=(x.shape[2], (w + 2) * k), mode="bilinear", align_corners=False)
-        x = x[..., k:-k]  # (B, C, h, out_w): drop the pad's k columns each side
-    elif w > out_w and w % out_w == 0:
-        x = F.avg_pool2d(x, kernel_size=(1, w // out_w))  # (B, C, h, out_w)
-    else:
-        raise ValueError(f"cannot resize width {w} to {out_w}: only integer factors are supported")
-    return x.squeeze(2) if squeeze else x
+        left, right = torch.roll(x, 1, dims=-1), torch.roll(x, -1, dims=-1)  # columns j - 1, j + 1
+        phases = []
+        for m in range(k):
+            # Output column j k + m sits at input position j + p.
+            p = (m + 0.5) / k - 0.5
+            phases.append(x + p * (x - left) if p < 0 else x + p * (right - x))  # (..., w)
+        return torch.stack(phases, dim=-1).flatten(-2)  # (..., w, k) -> (..., out_w)
+    if w > out_w and w % out_w == 0:
+        return x.unflatten(-1, (out_w, w // out_w)).mean(dim=-1)  # (..., out_w, k) -> (..., out_w)
+    raise ValueError(f"cannot resize width {w} to {out_w}: only integer factors are supported")
+
+
+def resize_height(x: torch.Tensor, out_h: int) -> torch.Tensor:
+    """Adaptive average over rows: ``(B, C, h, w) -> (B, C, out_h, w)``.
+
+    Output row i averages input rows ``floor(i h / out_h) .. ceil((i + 1) h / out_h) - 1``
+    (``F.adaptive_avg_pool2d``'s bins; rows repeat when ``out_h > h``), written as a
+    small matrix product because adaptive pooling's CUDA backward is not deterministic.
+    """
+    h = x.shape[2]
+    if h == out_h:
+        return x
+    i = torch.arange(out_h, device=x.device)
+    start = (i * h) // out_h  # (out_h,)
+    stop = ((i + 1) * h + out_h - 1) // out_h  # (out_h,)
+    rows = torch.arange(h, device=x.device)
+    bins = (rows[None] >= start[:, None]) & (rows[None] < stop[:, None])  # (out_h, h)
+    weight = bins.to(x.dtype) / (stop - start).to(x.dtype)[:, None]  # (out_h, h)
+    return torch.einsum("oh,bchw->bcow", weight, x)  # (B, C, out_h, w)
 
 
 # ----------------------------------------------------------------------------- HCM
@@ -93,7 +113,7 @@ class HCMBranch(nn.Module):
         # its 512-input value: average over rows for taller inputs, repeat rows for
         # shorter ones. At the reference height this is the identity.
         if x.shape[2] != self.ref_h:
-            x = F.adaptive_avg_pool2d(x, (self.ref_h, x.shape[3]))  # (B, c', ref_h, w)
+            x = resize_height(x, self.ref_h)  # (B, c', ref_h, w)
         x = resize_width_circular(x, out_w)  # (B, c', ref_h, out_w)
         return x.reshape(x.shape[0], -1, out_w)  # (B, c' * ref_h, out_w)
 
@@ -124,7 +144,8 @@ class HCM(nn.Module):
         self.out_channels = sum(c // out_scale * h for c, h in zip(in_channels, ref_hs, strict=True))
 
     def forward(self, feats: Sequence[torch.Tensor], out_w: int) -> torch.Tensor:
-        return torch.cat([b(f, out_w) for b, f in zip(self.branches, feats, strict=True)], dim=1)  # (B, C, S)
+        out = [b(f, out_w) for b, f in zip(self.branches, feats, strict=True)]  # 4 x (B, C_k * h_k, S)
+        return torch.cat(out, dim=1)  # (B, C, S)
 
 
 # ---------------------------------------------------------------------------- CPHC
@@ -156,7 +177,9 @@ class CPHCBranch(nn.Module):
             raise ValueError(f"cphc_mid_channels ({mid_c}) must be divisible by cphc_heads ({heads})")
         self.heads = heads
         self.pool_height = pool_height
-        self.reduce = nn.Sequential(nn.Conv2d(in_c, mid_c, 1, bias=False), nn.BatchNorm2d(mid_c), nn.ReLU(inplace=True))
+        self.reduce = nn.Sequential(
+            nn.Conv2d(in_c, mid_c, 1, bias=False), nn.BatchNorm2d(mid_c), nn.ReLU(inplace=True)
+        )
         self.attn = WrapConv2d(mid_c, heads, 3, padding=1)
         self.fuse = nn.Sequential(
             nn.Conv1d(2 * mid_c + heads, out_c, 1, bias=False), nn.BatchNorm1d(out_c), nn.ReLU(inplace=True)
@@ -198,7 +221,8 @@ class CPHC(nn.Module):
     reshape ties each channel group to one fixed band of rows, costs ~45 M parameters
     and only works at one input height). Pooling over height per channel keeps channel
     meanings intact and is height-agnostic. The dense work is one 1x1 reduction per block
-    (~1.5 GMAC at 512 x 1024 with ResNet-50, versus ~25 GMAC for HCM), so two CPHC models
+    (~1.6 GMAC and ~0.8 M parameters at 512 x 1024 with ResNet-50, versus ~25 GMAC and
+    ~45 M for HCM), so two CPHC models
     cost little more than two encoders; learned attention chooses the rows that matter in
     each column (the wall boundaries), max-pooling keeps sharp peaks, and the soft-argmax
     coordinate restores the vertical position that pooling would otherwise lose.
@@ -210,9 +234,11 @@ class CPHC(nn.Module):
         super().__init__()
         pools = (2, 1, 1, 1)  # 2x1 height pooling on block 1 only (see CPHCBranch)
         self.branches = nn.ModuleList(
-            CPHCBranch(c, mid_channels, out_channels, heads, p) for c, p in zip(in_channels, pools, strict=True)
+            CPHCBranch(c, mid_channels, out_channels, heads, p)
+            for c, p in zip(in_channels, pools, strict=True)
         )
         self.out_channels = out_channels * len(self.branches)
 
     def forward(self, feats: Sequence[torch.Tensor], out_w: int) -> torch.Tensor:
-        return torch.cat([b(f, out_w) for b, f in zip(self.branches, feats, strict=True)], dim=1)  # (B, 4 out_c, S)
+        out = [b(f, out_w) for b, f in zip(self.branches, feats, strict=True)]  # 4 x (B, out_c, S)
+        return torch.cat(out, dim=1)  # (B, 4 out_c, S)

@@ -9,8 +9,8 @@ Tensor contract::
     x: (B, 3, H, W) float in [0, 1], H and W multiples of 32 (W = 2 H for a panorama);
        ImageNet mean/std normalisation happens inside (registered buffers).
     -> dict of (B, W) float32 tensors (float32 also under bf16 autocast):
-       floor  floor-wall boundary latitude, radians, positive up: always < 0
-       ceil   ceiling-wall boundary latitude, radians: always > 0
+       floor  floor-wall boundary latitude, radians, positive up: <= -MIN_BOUNDARY_LAT < 0
+       ceil   ceiling-wall boundary latitude, radians: >= MIN_BOUNDARY_LAT > 0
        depth  horizontal camera-to-wall distance, metres: always >= min_depth > 0
        corner continuous corner-ness in [0, 1]
        sigma  (initial stage only) std-dev of the floor latitude, radians: >= sigma_min > 0
@@ -51,7 +51,11 @@ INIT_CEIL_LAT = 0.5  # radians
 INIT_DEPTH = 2.0  # metres
 INIT_SIGMA = 0.1  # radians
 INIT_CORNER = 0.27  # sigmoid(-1), HorizonNet's corner bias
+# Smallest |latitude| of a predicted boundary (radians): keeps floor < 0 < ceil strictly,
+# so boundary -> depth projections stay finite (1e-3 rad is ~1.6 km at 1.6 m camera height).
+MIN_BOUNDARY_LAT = 1e-3
 
+CUDNN_BF16_RNN = 91300  # first cuDNN version whose RNNs accept bfloat16 (9.13)
 INPUT_STRIDE = 32  # the encoder's total stride: input sides must be multiples of it
 
 
@@ -102,7 +106,9 @@ class ModelConfig:
                 raise ValueError(f"ModelConfig.{name}={getattr(self, name)!r}; expected one of {allowed}")
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if f.type in ("int", int) and (not isinstance(value, int) or isinstance(value, bool) or value <= 0):
+            if f.type in ("int", int) and (
+                not isinstance(value, int) or isinstance(value, bool) or value <= 0
+            ):
                 raise ValueError(f"ModelConfig.{f.name} must be a positive int, got {value!r}")
             if f.type in ("float", float) and (isinstance(value, bool) or not isinstance(value, int | float)):
                 raise ValueError(f"ModelConfig.{f.name} must be a number, got {value!r}")
@@ -115,7 +121,9 @@ class ModelConfig:
         if self.sigma_min <= 0 or self.min_depth <= 0:
             raise ValueError("ModelConfig.sigma_min and min_depth must be > 0")
         if self.hcm_ref_height % 512 != 0:
-            raise ValueError(f"ModelConfig.hcm_ref_height must be a multiple of 512, got {self.hcm_ref_height}")
+            raise ValueError(
+                f"ModelConfig.hcm_ref_height must be a multiple of 512, got {self.hcm_ref_height}"
+            )
 
     @property
     def outputs(self) -> tuple[str, ...]:
@@ -162,7 +170,9 @@ class U2RLENet(nn.Module):
 
         self.encoder = ResNet(config.backbone)
         if config.compression == "hcm":
-            self.compression: nn.Module = HCM(self.encoder.channels, config.hcm_ref_height, config.hcm_out_scale)
+            self.compression: nn.Module = HCM(
+                self.encoder.channels, config.hcm_ref_height, config.hcm_out_scale
+            )
         else:
             self.compression = CPHC(
                 self.encoder.channels, config.cphc_channels, config.cphc_mid_channels, config.cphc_heads
@@ -189,16 +199,32 @@ class U2RLENet(nn.Module):
     def _init_head_bias(self) -> None:
         c = self.config
         raw_init = {
-            "floor": _softplus_inv(-INIT_FLOOR_LAT),
-            "ceil": _softplus_inv(INIT_CEIL_LAT),
-            "depth": _softplus_inv(INIT_DEPTH - c.min_depth),
+            "floor": _softplus_inv(-INIT_FLOOR_LAT - MIN_BOUNDARY_LAT),
+            "ceil": _softplus_inv(INIT_CEIL_LAT - MIN_BOUNDARY_LAT),
+            "depth": _softplus_inv(max(INIT_DEPTH, 2 * c.min_depth) - c.min_depth),
             "corner": math.log(INIT_CORNER / (1.0 - INIT_CORNER)),
-            "sigma": _softplus_inv(INIT_SIGMA - c.sigma_min),
+            "sigma": _softplus_inv(max(INIT_SIGMA, 2 * c.sigma_min) - c.sigma_min),
         }
         with torch.no_grad():
             bias = self.heads.bias.view(len(self.outputs), c.step_cols)  # (K, step_cols)
             for k, name in enumerate(self.outputs):
                 bias[k].fill_(raw_init[name])
+
+    def _sequence(self, f: torch.Tensor) -> torch.Tensor:
+        """Sequence model over the steps: ``(B, S, C) -> (B, S, rnn_c)``."""
+        if not isinstance(self.rnn, nn.LSTM):
+            return self.rnn(f)
+        dev = f.device.type
+        if (
+            dev == "cuda"
+            and torch.is_autocast_enabled(dev)
+            and torch.get_autocast_dtype(dev) == torch.bfloat16
+            and (torch.backends.cudnn.version() or 0) < CUDNN_BF16_RNN
+        ):
+            # cuDNN's LSTM takes bf16 only from cuDNN 9.13: run it in float32 (~3 GMAC).
+            with torch.autocast(device_type=dev, enabled=False):
+                return self.rnn(f.float())[0]
+        return self.rnn(f)[0]
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         if x.dim() != 4 or x.shape[1] != 3:
@@ -212,11 +238,11 @@ class U2RLENet(nn.Module):
         feats = self.encoder(x)  # 4 x (B, C_k, H / s_k, W / s_k)
         f = self.compression(feats, steps)  # (B, C, S)
         f = f.permute(0, 2, 1).contiguous()  # (B, S, C)
-        if isinstance(self.rnn, nn.LSTM):
-            f, _ = self.rnn(f)  # (B, S, rnn_c)
-        else:
-            f = self.rnn(f)  # (B, S, rnn_c)
-        raw = self.heads(self.drop(f)).float()  # (B, S, K * step_cols), float32 from here on
+        f = self._sequence(f)  # (B, S, rnn_c)
+        # The heads run in float32 even under autocast: bf16 raw values would quantise
+        # the outputs (e.g. ~6 cm steps of depth near 10 m); the layer is tiny.
+        with torch.autocast(device_type=f.device.type, enabled=False):
+            raw = self.heads(self.drop(f).float())  # (B, S, K * step_cols), float32
         raw = raw.view(b, steps, len(self.outputs), self.config.step_cols)  # (B, S, K, step_cols)
         raw = raw.permute(0, 2, 1, 3).reshape(b, len(self.outputs), w)  # (B, K, W)
 
@@ -225,9 +251,9 @@ class U2RLENet(nn.Module):
         for k, name in enumerate(self.outputs):
             r = raw[:, k]  # (B, W)
             if name == "floor":
-                out[name] = -F.softplus(r)
+                out[name] = -F.softplus(r) - MIN_BOUNDARY_LAT
             elif name == "ceil":
-                out[name] = F.softplus(r)
+                out[name] = F.softplus(r) + MIN_BOUNDARY_LAT
             elif name == "depth":
                 out[name] = F.softplus(r) + c.min_depth
             elif name == "corner":
