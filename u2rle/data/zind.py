@@ -176,7 +176,7 @@ def open_zind(
                         continue
             except ValueError as exc:
                 reason = f"bad annotation: {exc}"
-            log.info("ZInD: skip %s: %s", ident, reason)
+            log.debug("ZInD: skip %s: %s", ident, reason)
             skipped.append((ident, reason))
     desc = f"zind {root} ({geometry}, {selection}, split={split})"
     out = SampleList(samples, skipped, desc)

@@ -1,0 +1,292 @@
+"""Layout of your own panoramas: floor polygon and area in metres.
+
+    u2rle predict room1.jpg room2.png --initial runs/initial/best.pt \\
+        --refine runs/refine/best.pt --out predictions/ [--camera-height 1.6] [--policy policy.json]
+
+For each image ``NAME`` it writes ``NAME.json`` (per-column boundaries, depth, sigma and
+uncertainty, merged columns, floor polygon, area, heights, the merge policy),
+``NAME_overlay.png`` (the panorama with the floor and ceiling boundaries; uncertain
+columns marked in red ticks at the bottom, merged columns in orange) and
+``NAME_topdown.png`` (the floor polygon from above on a metre grid, with the ground
+truth when ``--gt`` gives a label). A single panorama has no scale: distances assume the
+camera height given (default 1.6 m). Without ``--refine`` the initial stage alone is used.
+An image that cannot be read or is not 2:1 is reported and skipped; the exit code is 1
+when any image failed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import shapely
+import torch
+
+from u2rle import geometry
+from u2rle.data.horizonnet import corners_to_layout, read_label_cor
+from u2rle.data.sample import read_panorama, resize_panorama
+from u2rle.inference import forward_images
+from u2rle.merge import MergePolicy, PolicySearchResult, uncertainty_m
+from u2rle.metrics import MAX_DEPTH_M, estimate_ceiling_height_m, iou_2d
+from u2rle.runtime import resolve_device
+from u2rle.train import model_from_checkpoint
+
+__all__ = ["Predictor", "LayoutPrediction", "load_policy", "predict_files"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CAMERA_HEIGHT_M = 1.6
+SIMPLIFY_TOLERANCE_M = 0.05
+
+
+def load_policy(path: str | Path | None) -> MergePolicy:
+    """A merge policy from JSON: a policy dict, or a policy-search result; default the paper's."""
+    if path is None:
+        return MergePolicy()
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read merge policy ({exc})") from exc
+    try:
+        if "policy" in data and isinstance(data["policy"], dict):
+            return PolicySearchResult.from_dict(data).policy if "table" in data else MergePolicy.from_dict(
+                data["policy"])
+        return MergePolicy.from_dict(data)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: not a merge policy ({exc})") from exc
+
+
+@dataclass
+class LayoutPrediction:
+    """One panorama's layout (all per-column arrays ``(W,)``)."""
+
+    width: int
+    camera_height_m: float
+    floor_lat: np.ndarray
+    ceil_lat: np.ndarray
+    depth_m: np.ndarray
+    depth_head_m: np.ndarray
+    sigma: np.ndarray
+    uncertainty_m: np.ndarray
+    merged: np.ndarray
+    polygon_m: np.ndarray
+    polygon_simplified_m: np.ndarray
+    area_m2: float
+    ceiling_height_m: float
+    policy: dict[str, Any]
+    stages: list[str]
+
+    def to_json(self) -> dict[str, Any]:
+        def arr(a: np.ndarray, digits: int = 6) -> list:
+            return [None if not np.isfinite(v) else round(float(v), digits) for v in a]
+
+        return {
+            "width": self.width,
+            "camera_height_m": self.camera_height_m,
+            "ceiling_height_m": None if not np.isfinite(self.ceiling_height_m) else round(self.ceiling_height_m, 4),
+            "area_m2": round(self.area_m2, 4),
+            "stages": self.stages,
+            "policy": self.policy,
+            "floor_lat": arr(self.floor_lat),
+            "ceil_lat": arr(self.ceil_lat),
+            "depth_m": arr(self.depth_m, 4),
+            "depth_head_m": arr(self.depth_head_m, 4),
+            "sigma": arr(self.sigma),
+            "uncertainty_m": arr(self.uncertainty_m, 4),
+            "merged": [bool(v) for v in self.merged],
+            "polygon_m": [[round(float(x), 4), round(float(y), 4)] for x, y in self.polygon_m],
+            "polygon_simplified_m": [[round(float(x), 4), round(float(y), 4)] for x, y in self.polygon_simplified_m],
+            "conventions": "latitudes in radians, positive up; column c at longitude ((c+0.5)/W-0.5)*2pi; "
+                           "floor frame: column longitude theta looks along (x, y) = (-sin theta, cos theta), metres",
+        }
+
+
+class Predictor:
+    """Both stages and a merge policy, ready to run on images.
+
+    Args:
+        initial: initial-stage checkpoint (``best.pt``).
+        refine: refinement-stage checkpoint, or ``None`` for the initial stage alone.
+        policy: the merge policy (default: the paper's thresholds 0.2 m / 5 m).
+        width: input width (default: the width the initial stage was trained at).
+    """
+
+    def __init__(self, initial: str | Path, refine: str | Path | None = None, policy: MergePolicy | None = None,
+                 width: int | None = None, device: str = "auto", precision: str = "fp32",
+                 channels_last: bool = False) -> None:
+        self.device = resolve_device(device)
+        self.initial, ckpt = model_from_checkpoint(initial, self.device)
+        if "sigma" not in self.initial.outputs:
+            raise ValueError(f"{initial}: not an initial-stage checkpoint (no sigma head)")
+        self.refine = None
+        if refine is not None:
+            self.refine, _ = model_from_checkpoint(refine, self.device)
+        self.width = int(width or ckpt["config"].get("width", 1024))
+        self.policy = policy or MergePolicy()
+        self.precision = precision
+        self.channels_last = channels_last
+        if channels_last:
+            for m in (self.initial, self.refine):
+                if m is not None:
+                    m.to(memory_format=torch.channels_last)
+
+    def predict_image(self, image: np.ndarray, camera_height_m: float = DEFAULT_CAMERA_HEIGHT_M) -> LayoutPrediction:
+        """Predict one uint8 RGB panorama ``(H, 2H, 3)`` of any size."""
+        if not camera_height_m > 0:
+            raise ValueError(f"camera height must be positive, got {camera_height_m}")
+        img = resize_panorama(image, self.width)
+        x = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))[None]  # (1, 3, H, W) uint8
+        init = {k: v[0] for k, v in forward_images(self.initial, x, self.device, self.precision,
+                                                   self.channels_last).items()}
+        stages = ["initial"]
+        floor, ceil, depth_head = init["floor"], init["ceil"], init["depth"]
+        merged = np.zeros(self.width, bool)
+        if self.refine is not None:
+            ref = {k: v[0] for k, v in forward_images(self.refine, x, self.device, self.precision,
+                                                      self.channels_last).items()}
+            floor, merged = self.policy.apply(init["floor"], ref["floor"], init["sigma"], camera_height_m)
+            ceil = np.where(merged, ref["ceil"], init["ceil"])
+            depth_head = np.where(merged, ref["depth"], init["depth"])
+            stages.append("refine")
+        depth = np.minimum(geometry.floor_lat_to_depth(floor, camera_height_m), MAX_DEPTH_M)
+        polygon = depth[:, None] * geometry.lon_to_dir(geometry.column_lons(self.width))
+        simplified = shapely.Polygon(polygon).simplify(SIMPLIFY_TOLERANCE_M, preserve_topology=True)
+        simple = np.asarray(simplified.exterior.coords)[:-1] if not simplified.is_empty else polygon
+        return LayoutPrediction(
+            width=self.width,
+            camera_height_m=float(camera_height_m),
+            floor_lat=floor,
+            ceil_lat=ceil,
+            depth_m=depth,
+            depth_head_m=depth_head,
+            sigma=init["sigma"],
+            uncertainty_m=uncertainty_m(init["floor"], init["sigma"], camera_height_m),
+            merged=merged,
+            polygon_m=polygon,
+            polygon_simplified_m=simple,
+            area_m2=abs(geometry.polygon_area(polygon)),
+            ceiling_height_m=estimate_ceiling_height_m(floor, ceil, camera_height_m),
+            policy=self.policy.to_dict() if self.refine is not None else {"mode": "initial"},
+            stages=stages,
+        )
+
+
+# --------------------------------------------------------------------------------------
+# Pictures
+# --------------------------------------------------------------------------------------
+def draw_overlay(image: np.ndarray, pred: LayoutPrediction) -> np.ndarray:
+    """The panorama (resized to the prediction's width) with boundaries and marks, RGB."""
+    img = resize_panorama(image, pred.width).copy()
+    h = pred.width // 2
+    cols = np.arange(pred.width)
+    for lat, colour in ((pred.floor_lat, (40, 255, 40)), (pred.ceil_lat, (60, 160, 255))):
+        rows = geometry.lat_to_row(lat, h)
+        pts = np.stack([cols, np.clip(rows, 0, h - 1)], 1)
+        ok = np.isfinite(rows)
+        # split the polyline where it wraps or jumps by more than a quarter of the height
+        breaks = np.flatnonzero(np.abs(np.diff(rows)) > h / 4) + 1
+        for seg in np.split(np.arange(pred.width), breaks):
+            seg = seg[ok[seg]]
+            if len(seg) > 1:
+                cv2.polylines(img, [np.round(pts[seg]).astype(np.int32)], False, colour, 1, cv2.LINE_AA)
+    threshold = pred.policy.get("u_threshold")
+    if threshold is not None:
+        uncertain = pred.uncertainty_m > threshold
+        img[h - 6 : h - 3][:, uncertain] = (255, 40, 40)  # red ticks under the horizon: U > threshold
+    img[h - 3 : h][:, pred.merged] = (255, 160, 0)  # orange: taken from the refinement stage
+    return img
+
+
+def draw_topdown(pred: LayoutPrediction, path: Path, gt_polygon: np.ndarray | None = None, title: str = "") -> None:
+    """The floor polygon from above on a 1 m grid (matplotlib)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6), dpi=100)
+    p = np.vstack([pred.polygon_m, pred.polygon_m[:1]])
+    ax.fill(p[:, 0], p[:, 1], color="tab:green", alpha=0.2)
+    ax.plot(p[:, 0], p[:, 1], color="tab:green", lw=1.5, label=f"prediction {pred.area_m2:.1f} m²")
+    pts = [p]
+    if gt_polygon is not None:
+        q = np.vstack([gt_polygon, gt_polygon[:1]])
+        area = abs(geometry.polygon_area(gt_polygon))
+        ax.plot(q[:, 0], q[:, 1], color="tab:blue", lw=1.5, ls="--",
+                label=f"ground truth {area:.1f} m² (IoU {100 * iou_2d(pred.polygon_m, gt_polygon):.1f}%)")
+        pts.append(q)
+    ax.plot([0], [0], marker="o", color="k", ms=5, label="camera")
+    ax.annotate("", xy=(0, 0.8), xytext=(0, 0), arrowprops={"arrowstyle": "->", "color": "k"})
+    allp = np.vstack(pts)
+    lo, hi = np.floor(allp.min(0)) - 1, np.ceil(allp.max(0)) + 1
+    ax.set_xticks(np.arange(lo[0], hi[0] + 1))
+    ax.set_yticks(np.arange(lo[1], hi[1] + 1))
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.grid(True, lw=0.5, alpha=0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m), towards the image centre")
+    ax.set_title(title or "floor plan (1 m grid)")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def read_gt_polygon(path: Path, width: int, camera_height_m: float) -> np.ndarray:
+    """A ground-truth floor polygon from a HorizonNet ``label_cor`` .txt or a u2rle label .json."""
+    if path.suffix == ".json":
+        data = json.loads(path.read_text())
+        if "polygon_m" not in data:
+            raise ValueError(f"{path}: no 'polygon_m' in the label")
+        return np.asarray(data["polygon_m"], dtype=np.float64)
+    poly, _ = corners_to_layout(read_label_cor(path, width), width, camera_height_m, str(path))
+    return poly
+
+
+def _gt_for(gt: Path | None, image: Path, n_images: int) -> Path | None:
+    if gt is None:
+        return None
+    if gt.is_dir():
+        for ext in (".txt", ".json"):
+            cand = gt / f"{image.stem}{ext}"
+            if cand.is_file():
+                return cand
+        return None
+    if n_images > 1:
+        raise ValueError("--gt is a single label file but several images were given; pass a folder of labels")
+    return gt
+
+
+def predict_files(predictor: Predictor, images: Sequence[str | Path], out_dir: str | Path,
+                  camera_height_m: float = DEFAULT_CAMERA_HEIGHT_M, gt: str | Path | None = None) -> dict[str, str]:
+    """Run on image files; returns ``{image: "ok" | error message}``; never stops on a bad image."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    gt_path = Path(gt) if gt is not None else None
+    status: dict[str, str] = {}
+    for image_path in map(Path, images):
+        try:
+            image = read_panorama(image_path)
+            pred = predictor.predict_image(image, camera_height_m)
+            name = image_path.stem
+            (out / f"{name}.json").write_text(json.dumps({"image": str(image_path), **pred.to_json()}, indent=1))
+            cv2.imwrite(str(out / f"{name}_overlay.png"), cv2.cvtColor(draw_overlay(image, pred), cv2.COLOR_RGB2BGR))
+            label = _gt_for(gt_path, image_path, len(images))
+            # a label's pixel coordinates refer to the original image's width
+            gt_poly = read_gt_polygon(label, image.shape[1], camera_height_m) if label else None
+            draw_topdown(pred, out / f"{name}_topdown.png", gt_poly, title=name)
+            status[str(image_path)] = "ok"
+            log.info("%s: area %.2f m², %d/%d columns merged", image_path, pred.area_m2, int(pred.merged.sum()),
+                     pred.width)
+        except (ValueError, OSError) as exc:
+            status[str(image_path)] = str(exc)
+    return status
