@@ -11,7 +11,7 @@ metre, so a pattern of ``S`` texels covers ``S / PATTERN_PX_PER_M`` metres.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import cv2
 import numpy as np
@@ -30,11 +30,16 @@ PATTERN_PX_PER_M = 128.0
 _SEED = 20240611  # fixed: the patterns are part of the renderer, not of a sample
 
 
-def fft_noise(rng: np.random.Generator, shape: tuple[int, int], beta: float = 1.5,
-              aniso: tuple[float, float] = (1.0, 1.0), cutoff: float | None = None) -> np.ndarray:
+def fft_noise(
+    rng: np.random.Generator,
+    shape: tuple[int, int],
+    beta: float = 1.5,
+    aniso: tuple[float, float] = (1.0, 1.0),
+    cutoff: float | None = None,
+) -> np.ndarray:
     """Periodic ``1/f^beta`` noise of ``shape`` (rows, cols), zero mean, unit std, float32.
 
-    ``aniso = (ay, ax)`` scales the frequencies per axis (``ax < ay`` stretches the noise
+    ``aniso = (ay, ax)`` scales the frequencies per axis (``ax > ay`` stretches the noise
     along x, like wood grain); ``cutoff`` (cycles per texel) applies a Gaussian low-pass.
     """
     h, w = shape
@@ -52,10 +57,17 @@ def fft_noise(rng: np.random.Generator, shape: tuple[int, int], beta: float = 1.
     return n.astype(np.float32)
 
 
+def _wrap_blur(img: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur of a periodic image (wrap-around borders)."""
+    p = int(np.ceil(3 * sigma)) + 1
+    big = cv2.copyMakeBorder(img, p, p, p, p, cv2.BORDER_WRAP)
+    return cv2.GaussianBlur(big, (0, 0), sigma)[p:-p, p:-p]
+
+
 def _wood_planks(rng: np.random.Generator, size: int = 512, plank_px: int = 16) -> np.ndarray:
     """Staggered planks along x (4 m tile, 12.5 cm planks), grain, seams; values ~[0, 1]."""
-    grain = fft_noise(rng, (size, size), beta=1.2, aniso=(1.0, 0.08), cutoff=0.25)
-    fine = fft_noise(rng, (size, size), beta=0.6, aniso=(1.0, 0.15), cutoff=0.45)
+    grain = fft_noise(rng, (size, size), beta=1.2, aniso=(1.0, 12.0), cutoff=0.25)
+    fine = fft_noise(rng, (size, size), beta=0.6, aniso=(1.0, 6.0), cutoff=0.45)
     rows = size // plank_px
     out = np.empty((size, size), np.float32)
     xs = np.arange(size)
@@ -68,13 +80,13 @@ def _wood_planks(rng: np.random.Generator, size: int = 512, plank_px: int = 16) 
         shift = int(rng.integers(0, size))
         pid = np.searchsorted(cuts, (xs + shift) % size, side="right") - 1  # plank id per column
         n_planks = len(cuts)
-        bright = rng.normal(0.0, 0.09, n_planks).astype(np.float32)
+        bright = rng.normal(0.0, 0.05, n_planks).astype(np.float32)
         gshift = rng.integers(0, size, (n_planks, 2))
         y0, y1 = j * plank_px, (j + 1) * plank_px
         yy = np.arange(y0, y1)[:, None]
         gy = (yy + gshift[pid, 0][None, :]) % size
         gx = (xs[None, :] + gshift[pid, 1][None, :]) % size
-        band = 0.5 + bright[pid][None, :] + 0.11 * grain[gy, gx] + 0.04 * fine[gy, gx]
+        band = 0.5 + bright[pid][None, :] + 0.13 * grain[gy, gx] + 0.05 * fine[gy, gx]
         # seams: a dark line at the plank row edge and at the plank ends
         band[0, :] -= 0.22
         band[-1, :] -= 0.06
@@ -82,15 +94,14 @@ def _wood_planks(rng: np.random.Generator, size: int = 512, plank_px: int = 16) 
         band[:, ends] -= 0.2
         band[:, (ends - 1) % size] -= 0.06
         out[y0:y1] = band
-    return cv2.GaussianBlur(out, (3, 3), 0.5, borderType=cv2.BORDER_WRAP)
+    return _wrap_blur(out, 0.5)
 
 
 def _carpet(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     """Carpet pile: fine speckle plus soft mottling (2 m tile)."""
-    speckle = cv2.GaussianBlur(rng.standard_normal((size, size)).astype(np.float32), (3, 3), 0.7,
-                               borderType=cv2.BORDER_WRAP)
+    speckle = _wrap_blur(rng.standard_normal((size, size)).astype(np.float32), 0.7)
     mottle = fft_noise(rng, (size, size), beta=1.8)
-    out = 0.5 + 0.16 * speckle / speckle.std() + 0.05 * mottle
+    out = 0.5 + 0.08 * speckle / speckle.std() + 0.05 * mottle
     return out.astype(np.float32)
 
 
@@ -105,24 +116,23 @@ def _tiles(rng: np.random.Generator, size: int = 512, n_tiles: int = 8) -> np.nd
     grout[(np.arange(size) % t) < 2] = True
     out[grout, :] = 0.25
     out[:, grout] = 0.25
-    return cv2.GaussianBlur(out.astype(np.float32), (3, 3), 0.6, borderType=cv2.BORDER_WRAP)
+    return _wrap_blur(out.astype(np.float32), 0.6)
 
 
 def _plaster(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     """Painted plaster: slight unevenness and orange-peel grain, zero mean."""
     low = fft_noise(rng, (size, size), beta=2.0)
-    peel = cv2.GaussianBlur(rng.standard_normal((size, size)).astype(np.float32), (3, 3), 0.8,
-                            borderType=cv2.BORDER_WRAP)
+    peel = _wrap_blur(rng.standard_normal((size, size)).astype(np.float32), 0.8)
     return (0.6 * low + 0.4 * peel / peel.std()).astype(np.float32)
 
 
 def _grain(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     """Wood grain for doors and furniture, along x, zero mean."""
-    return fft_noise(rng, (size, size), beta=1.3, aniso=(1.0, 0.07), cutoff=0.3)
+    return fft_noise(rng, (size, size), beta=1.3, aniso=(1.0, 14.0), cutoff=0.3)
 
 
 def _outdoor(rng: np.random.Generator, size: tuple[int, int] = (128, 256)) -> np.ndarray:
-    """A bright, blurred view out of a window: sky, a band of greenery, a lawn. ``(H, W, 3)`` RGB in [0, 1]."""
+    """A bright, blurred view out of a window: sky, greenery, a lawn; ``(H, W, 3)`` RGB in [0, 1]."""
     h, w = size
     v = np.linspace(0.0, 1.0, h, dtype=np.float32)[:, None]
     sky = np.stack([0.86 + 0.1 * v, 0.9 + 0.07 * v, 0.97 + 0.0 * v], -1) * np.ones((1, w, 1), np.float32)
@@ -148,7 +158,7 @@ _MAKERS = {
 PATTERNS = tuple(_MAKERS)
 
 
-@lru_cache(maxsize=None)
+@cache
 def pattern(name: str) -> np.ndarray:
     """The cached grey-level pattern ``name`` (one of :data:`PATTERNS`); read-only."""
     if name not in _MAKERS:
@@ -165,8 +175,7 @@ def tile_to(tile: np.ndarray, shape: tuple[int, int], offset: tuple[int, int] = 
     oy, ox = offset[0] % th, offset[1] % tw
     ny = -(-(shape[0] + oy) // th)
     nx = -(-(shape[1] + ox) // tw)
-    reps = (ny, nx) + (1,) * (tile.ndim - 2)
-    return np.tile(tile, reps)[oy : oy + shape[0], ox : ox + shape[1]]
+    return cv2.repeat(np.ascontiguousarray(tile), ny, nx)[oy : oy + shape[0], ox : ox + shape[1]]
 
 
 def door_image(h: int, w: int, panels: int, rng_values: np.ndarray) -> np.ndarray:
@@ -214,11 +223,19 @@ def door_image(h: int, w: int, panels: int, rng_values: np.ndarray) -> np.ndarra
     return img
 
 
-def window_image(h: int, w: int, frame_px: int, mullions: tuple[int, int], offset: tuple[int, int],
-                 frame_rgb: np.ndarray, brightness: float) -> np.ndarray:
-    """A bright window with frame and mullions, ``(h, w, 3)`` RGB float32 in [0, ~1.2].
+def window_image(
+    h: int,
+    w: int,
+    frame_px: int,
+    mullions: tuple[int, int],
+    offset: tuple[int, int],
+    frame_rgb: np.ndarray,
+    brightness: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A bright window with frame and mullions: ``(h, w, 3)`` RGB float32 and a frame mask.
 
-    ``mullions = (n_vertical, n_horizontal)`` inner bars; ``offset`` picks the view.
+    ``mullions = (n_vertical, n_horizontal)`` inner bars; ``offset`` picks the view. The
+    ``(h, w)`` bool mask marks the frame and bars (lit by the room, not by the outside).
     """
     view = pattern("outdoor")
     vy = offset[0] % max(1, view.shape[0] // 3)
@@ -227,19 +244,18 @@ def window_image(h: int, w: int, frame_px: int, mullions: tuple[int, int], offse
     img = cv2.resize(np.ascontiguousarray(src), (w, h), interpolation=cv2.INTER_LINEAR) * brightness
     f = max(1, frame_px)
     bar = max(1, f // 2)
-    frame = frame_rgb.astype(np.float32)
-    img[:f, :] = frame
-    img[h - f :, :] = frame * 0.95
-    img[:, :f] = frame
-    img[:, w - f :] = frame
+    mask = np.zeros((h, w), bool)
+    mask[:f, :] = mask[h - f :, :] = True
+    mask[:, :f] = mask[:, w - f :] = True
     nv, nh = mullions
     for k in range(1, nv + 1):
         x = int(round(k * w / (nv + 1)))
-        img[:, max(0, x - bar // 2) : x + (bar + 1) // 2 + 0] = frame
+        mask[:, max(0, x - bar // 2) : x + (bar + 1) // 2] = True
     for k in range(1, nh + 1):
         y = int(round(k * h / (nh + 1)))
-        img[max(0, y - bar // 2) : y + (bar + 1) // 2, :] = frame
-    # the sill shadow and the inner reveal: darker lines inside the frame
+        mask[max(0, y - bar // 2) : y + (bar + 1) // 2, :] = True
+    img[mask] = frame_rgb.astype(np.float32)
+    # the inner reveal: a darker line inside the frame, top and left
     img[f : f + 1, f : w - f] *= 0.8
     img[f : h - f, f : f + 1] *= 0.85
-    return img
+    return img, mask

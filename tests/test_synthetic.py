@@ -1,0 +1,349 @@
+"""The synthetic dataset: determinism, exact ground truth in the pixels, room statistics, cache, export.
+
+Small widths (256 / 512) and a few hundred geometry-only rooms keep this file fast.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import json
+import pickle
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from shapely.geometry import Point, Polygon
+
+from u2rle import geometry
+from u2rle.data import SampleList, open_dataset
+from u2rle.data.render import (
+    LABEL_CEILING,
+    LABEL_FLOOR,
+    LABEL_FURNITURE,
+    LABEL_WALL,
+    render_room,
+    wall_hits,
+)
+from u2rle.data.synthetic import (
+    PROFILES,
+    ROOM_TYPES,
+    SyntheticRender,
+    export,
+    is_manhattan,
+    open_synthetic,
+)
+
+W = 256
+N_STATS = 400  # rooms per profile for the distribution tests (geometry only)
+
+
+@pytest.fixture(scope="module")
+def stats_rooms() -> dict[str, list]:
+    """Rooms and metadata of the first N_STATS training rooms of each profile."""
+    out = {}
+    for prof in PROFILES:
+        ds = open_synthetic(n=N_STATS, seed=0, profile=prof)
+        out[prof] = [ds.room(i) for i in range(N_STATS)]
+    return out
+
+
+def _digest(img: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(img).tobytes()).hexdigest()
+
+
+def _expected_labels(sample, width: int) -> np.ndarray:
+    """Labels from the ground truth alone: floor below floor_lat, ceiling above ceil_lat."""
+    floor_lat, ceil_lat, _ = sample.columns(width)
+    lat = geometry.row_to_lat(np.arange(width // 2), width // 2)[:, None]
+    return np.where(
+        lat < floor_lat[None], LABEL_FLOOR, np.where(lat > ceil_lat[None], LABEL_CEILING, LABEL_WALL)
+    )
+
+
+# --------------------------------------------------------------------------------------
+# Contract
+# --------------------------------------------------------------------------------------
+def test_open_dataset_contract():
+    ds = open_dataset("synthetic", n=20, seed=1)
+    assert isinstance(ds, SampleList) and len(ds) == 20
+    s = ds[3]
+    assert s.image_path is None and s.occluders_m == ()
+    assert s.name == "synthetic-s1-train-000003"
+    assert s.meta["room_type"] in ROOM_TYPES and s.meta["profile"] == "default"
+    assert s.meta["n_corners"] == len(s.polygon_m)
+    assert isinstance(s.render, SyntheticRender)
+    img = s.load_image(W)
+    assert img.shape == (W // 2, W, 3) and img.dtype == np.uint8
+    assert img.std() > 10  # a picture, not a flat fill
+    assert ds[-1].name == ds[19].name
+    assert [x.name for x in ds[2:4]] == [ds[2].name, ds[3].name]
+    with pytest.raises(IndexError):
+        ds[20]
+
+
+def test_options_are_checked():
+    with pytest.raises(TypeError):
+        open_dataset("synthetic", n=4, colour="red")
+    with pytest.raises(ValueError):
+        open_synthetic(n=4, profile="huge")
+    with pytest.raises(ValueError):
+        open_synthetic(n=4, split="holdout")
+    with pytest.raises(ValueError):
+        open_synthetic(n=4, room_types=["castle"])
+    only = open_synthetic(n=6, room_types="open_space")
+    assert {only.room(i)[1]["room_type"] for i in range(6)} == {"open_space"}
+
+
+def test_splits_are_separate_streams():
+    train = open_synthetic(n=40, seed=0)
+    val = open_synthetic(n=40, seed=0, split="val")
+    test = open_synthetic(n=40, seed=0, split="test", test_size=7)
+    assert len(train) == 40 and len(val) == 5 and len(test) == 7
+    assert len(open_synthetic(n=8, split="val")) == 4  # max(4, n // 8)
+    assert val[0].name == "synthetic-s0-val-000000" and test[0].name == "synthetic-s0-test-000000"
+    assert open_synthetic(n=3, split="train")[1].name == open_synthetic(n=3)[1].name
+    polys = [d[0].polygon_m for d in (train, val, test)]
+    assert not np.array_equal(polys[0], polys[1]) and not np.array_equal(polys[1], polys[2])
+    assert open_synthetic(n=2, profile="far")[0].name == "synthetic-far-s0-train-000000"
+
+
+# --------------------------------------------------------------------------------------
+# Determinism
+# --------------------------------------------------------------------------------------
+def test_access_order_does_not_matter():
+    a = open_synthetic(n=12, seed=4)
+    b = open_synthetic(n=12, seed=4)
+    forward = [a[i] for i in range(12)]
+    backward = [b[i] for i in reversed(range(12))][::-1]
+    for x, y in zip(forward, backward, strict=True):
+        assert x.name == y.name
+        np.testing.assert_array_equal(x.polygon_m, y.polygon_m)
+        assert x.camera_height_m == y.camera_height_m and x.meta == y.meta
+    assert _digest(forward[7].load_image(W)) == _digest(open_synthetic(n=12, seed=4)[7].load_image(W))
+    assert not np.array_equal(forward[0].polygon_m, open_synthetic(n=12, seed=5)[0].polygon_m)
+
+
+def test_furniture_keeps_room_and_ground_truth():
+    with_f = open_synthetic(n=10, seed=2)
+    without = open_synthetic(n=10, seed=2, furniture=False)
+    n_boxes = 0
+    for i in range(10):
+        a, b = with_f[i], without[i]
+        np.testing.assert_array_equal(a.polygon_m, b.polygon_m)
+        assert b.meta["furniture"] == []
+        room = a.render.room
+        lab = render_room(room, W, layers="labels")
+        np.testing.assert_array_equal(lab, render_room(b.render.room, W, layers="labels"))
+        if room.boxes:
+            n_boxes += 1
+            lab_f = render_room(room, W, layers="labels_furniture")
+            assert (lab_f == LABEL_FURNITURE).any()
+            np.testing.assert_array_equal(lab_f[lab_f != LABEL_FURNITURE], lab[lab_f != LABEL_FURNITURE])
+    assert n_boxes >= 5
+
+
+def test_same_image_in_a_child_process_and_from_a_pickle(tmp_path: Path):
+    """A fresh process regenerates the sample identically; an unpickled sample renders identically."""
+    ds = open_synthetic(n=30, seed=9, split="val", val_size=30)
+    sample = ds[17]
+    pickle_path = tmp_path / "sample.pkl"
+    pickle_path.write_bytes(pickle.dumps(sample))
+    code = (
+        "import hashlib, pickle, sys, numpy as np\n"
+        "from u2rle.data.synthetic import open_synthetic\n"
+        "d = lambda im: hashlib.sha256(np.ascontiguousarray(im).tobytes()).hexdigest()\n"
+        f"fresh = open_synthetic(n=30, seed=9, split='val', val_size=30)[17].load_image({W})\n"
+        f"loaded = pickle.load(open(sys.argv[1], 'rb')).load_image({W})\n"
+        "print(d(fresh), d(loaded))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(pickle_path)],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+    )
+    fresh, loaded = out.stdout.split()
+    here = _digest(sample.load_image(W))
+    assert fresh == here and loaded == here
+
+
+# --------------------------------------------------------------------------------------
+# Exactness: the ground truth is in the pixels
+# --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("width", [256, 512])
+def test_label_map_is_the_ground_truth(width: int):
+    ds = open_synthetic(n=16, seed=3)
+    for i in range(16):
+        s = ds[i]
+        np.testing.assert_array_equal(
+            render_room(s.render.room, width, layers="labels"), _expected_labels(s, width)
+        )
+
+
+def test_wall_hits_agree_with_geometry():
+    ds = open_synthetic(n=20, seed=6)
+    dirs = geometry.lon_to_dir(geometry.column_lons(512))
+    for i in range(20):
+        poly = ds[i].polygon_m
+        t, edge, u = wall_hits(poly, dirs)
+        np.testing.assert_allclose(t, geometry.raycast_depth(poly, geometry.column_lons(512)), rtol=1e-12)
+        a, b = poly[edge], np.roll(poly, -1, axis=0)[edge]
+        np.testing.assert_allclose(a + u[:, None] * (b - a), t[:, None] * dirs, atol=1e-9)
+
+
+def test_rgb_edges_sit_on_the_ground_truth():
+    """Without furniture, the picture steps sharply at the GT floor and ceiling rows.
+
+    Per column: a step of more than 8 grey levels within 1 px of the GT boundary. Per room:
+    the median step, as a function of the offset from the GT row, peaks at the GT row
+    (baseboards and crown mouldings add their own edges a few pixels away).
+    """
+    width, h = 512, 256
+    n = 16
+    ds = open_synthetic(n=n, seed=11, furniture=False)
+    lat = geometry.row_to_lat(np.arange(h), h)
+    cols = np.arange(width)
+    strong = {"floor": [], "ceiling": []}
+    peaks = {"floor": [], "ceiling": []}
+    for i in range(n):
+        s = ds[i]
+        grey = s.load_image(width).astype(np.float32).mean(axis=2)
+        step = np.abs(np.diff(grey, axis=0))  # step[r] = |row r+1 - row r|, (H-1, W)
+        floor_lat, ceil_lat, _ = s.columns(width)
+        last_wall = (lat[:, None] >= floor_lat[None]).sum(axis=0) - 1  # GT step: last wall row -> floor
+        last_ceil = (lat[:, None] > ceil_lat[None]).sum(axis=0) - 1  # GT step: ceiling -> first wall row
+        for key, rows in (("floor", last_wall), ("ceiling", last_ceil)):
+            at = np.stack([step[np.clip(rows + k, 0, h - 2), cols] for k in range(-4, 5)])  # (9, W)
+            strong[key].append(np.mean(at[3:6].max(axis=0) > 8.0))
+            peaks[key].append(int(np.argmax(np.median(at, axis=1))) - 4)
+    assert np.mean(strong["floor"]) > 0.9 and np.mean(strong["ceiling"]) > 0.85, strong
+    for key in peaks:
+        assert np.mean(np.abs(peaks[key]) <= 1) >= 0.9, (key, peaks[key])
+
+
+def test_stretched_labels_match_the_stretched_room():
+    augment = pytest.importorskip("u2rle.data.augment", reason="u2rle.data.augment is not available yet")
+    stretch = augment.pano_stretch
+    kwargs = (
+        {"interpolation": cv2.INTER_NEAREST}
+        if "interpolation" in inspect.signature(stretch).parameters
+        else {}
+    )
+    ds = open_synthetic(n=6, seed=12)
+    for i in range(6):
+        room = ds[i].render.room
+        for kx, kz in ((1.6, 1.0), (0.7, 1.3), (2.0, 0.5)):
+            lab = render_room(room, W, layers="labels")
+            got = np.asarray(stretch(lab, kx, kz, **kwargs))
+            want = render_room(room.scaled(kx, kz), W, layers="labels")
+            # compare away from class boundaries (+-1 px)
+            edge = np.zeros(want.shape, bool)
+            edge[1:] |= want[1:] != want[:-1]
+            edge[:-1] |= want[1:] != want[:-1]
+            edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            assert (got == want)[~edge].mean() >= 0.98, (i, kx, kz)
+
+
+# --------------------------------------------------------------------------------------
+# Room statistics (geometry only)
+# --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("profile", list(PROFILES))
+def test_room_type_mix(stats_rooms, profile: str):
+    rooms = stats_rooms[profile]
+    counts = Counter(meta["room_type"] for _, meta in rooms)
+    assert set(counts) == set(ROOM_TYPES)
+    for t, p in PROFILES[profile].mix.items():
+        tol = 4.0 * np.sqrt(p * (1 - p) / N_STATS) + 0.01
+        assert abs(counts[t] / N_STATS - p) <= tol, (t, counts[t] / N_STATS, p)
+    assert all(meta["profile"] == profile for _, meta in rooms)
+
+
+def test_rooms_are_valid_and_camera_inside(stats_rooms):
+    corners = Counter()
+    for rooms in stats_rooms.values():
+        for room, meta in rooms:
+            poly = geometry.validate_polygon(room.polygon)
+            assert len(poly) == len(room.polygon) == meta["n_corners"]
+            corners[len(poly)] += 1
+            shape = Polygon(poly)
+            assert shape.exterior.distance(Point(0.0, 0.0)) >= 0.3 - 1e-9
+            diameter = np.linalg.norm(poly[:, None] - poly[None], axis=2).max()
+            assert diameter <= 15.0 * np.sqrt(2) + 1e-6  # no side over 15 m
+            assert 1.2 <= room.camera_height <= 1.7 and 2.3 <= room.ceiling_height <= 3.5
+            for b in room.boxes:
+                assert shape.contains(Polygon(b.footprint)) and b.height < room.ceiling_height
+            if meta["room_type"] == "non_manhattan":
+                assert not is_manhattan(poly, tol_deg=8.0)  # some wall well off the others' axes
+            else:
+                assert is_manhattan(poly)
+            if meta["room_type"] == "rectangle":
+                assert len(poly) == 4
+    assert min(corners) == 4 and max(corners) >= 12
+
+
+def test_rooms_are_randomly_rotated(stats_rooms):
+    angles = []
+    for room, meta in stats_rooms["default"]:
+        if meta["room_type"] == "rectangle":
+            e = room.polygon[1] - room.polygon[0]
+            angles.append(np.mod(np.arctan2(e[1], e[0]), np.pi / 2))
+    hist = np.histogram(angles, bins=4, range=(0, np.pi / 2))[0]
+    assert hist.min() > 0.1 * len(angles)
+
+
+def test_depth_profiles(stats_rooms):
+    frac = {}
+    lons = geometry.column_lons(128)
+    for profile, rooms in stats_rooms.items():
+        d = np.concatenate([geometry.raycast_depth(room.polygon, lons) for room, _ in rooms])
+        frac[profile] = (np.mean(d <= 4.0), np.mean(d > 7.0), d.max())
+    within, beyond7, dmax = frac["default"]
+    assert 0.85 <= within <= 0.95 and dmax > 10.0  # ZInD-like: most walls near, a tail past 10 m
+    within, beyond7, _ = frac["far"]
+    assert within < 0.45 and beyond7 > 0.2  # distant walls dominate
+
+
+# --------------------------------------------------------------------------------------
+# Cache and export
+# --------------------------------------------------------------------------------------
+def test_cache_hit_returns_identical_bytes(tmp_path: Path):
+    ds = open_synthetic(n=3, seed=1, cache_dir=tmp_path)
+    s = ds[1]
+    first = s.load_image(W)
+    path = s.render.cache_path(W)
+    assert path is not None and path.is_file() and path.parent == tmp_path
+    stamp = path.stat().st_mtime_ns
+    again = open_synthetic(n=3, seed=1, cache_dir=tmp_path)[1].load_image(W)
+    assert _digest(again) == _digest(first) and path.stat().st_mtime_ns == stamp
+    assert _digest(first) == _digest(open_synthetic(n=3, seed=1)[1].load_image(W))  # same as uncached
+    assert s.render.cache_path(2 * W) != path
+    assert open_synthetic(n=3, seed=1, cache_dir=tmp_path, furniture=False)[1].render.cache_path(W) != path
+
+
+def test_export_u2rle_round_trip(tmp_path: Path):
+    count = export(tmp_path, n=3, seed=2, width=W)
+    assert count == 3
+    ds = open_synthetic(n=3, seed=2)
+    for s in ds:
+        label = json.loads((tmp_path / "label" / f"{s.name}.json").read_text())
+        np.testing.assert_allclose(np.array(label["polygon_m"]), s.polygon_m)
+        assert (
+            label["camera_height_m"] == s.camera_height_m and label["ceiling_height_m"] == s.ceiling_height_m
+        )
+        assert label["meta"]["room_type"] == s.meta["room_type"] and label["width"] == W
+        img = cv2.cvtColor(cv2.imread(str(tmp_path / "img" / f"{s.name}.png")), cv2.COLOR_BGR2RGB)
+        np.testing.assert_array_equal(img, s.load_image(W))
+
+
+def test_export_horizonnet(tmp_path: Path):
+    pytest.importorskip("u2rle.data.horizonnet", reason="u2rle.data.horizonnet is not available yet")
+    assert export(tmp_path, n=2, seed=0, width=W, fmt="horizonnet") == 2
+    assert len(list((tmp_path / "img").iterdir())) == 2 and len(list((tmp_path / "label_cor").iterdir())) == 2
+    with pytest.raises(ValueError):
+        export(tmp_path, n=1, width=W, fmt="coco")
