@@ -27,3 +27,23 @@ def zind_root() -> Path:
     if not root.is_dir():
         pytest.skip(f"U2RLE_ZIND_SAMPLE={root} does not exist")
     return root
+
+
+def tiny_train_config(tmp_data: str = "synthetic:n=8,seed=0,val_size=4,test_size=4", **kw):
+    """A training config small enough for CPU tests (ResNet-18, small LSTM, 256 wide)."""
+    import dataclasses
+
+    from u2rle.model import ModelConfig
+    from u2rle.train import OptimConfig, TrainConfig
+
+    optim = dataclasses.replace(OptimConfig(), epochs=kw.pop("epochs", 1), batch_size=kw.pop("batch_size", 4),
+                                lr=kw.pop("lr", 3e-4))
+    model = ModelConfig(backbone="resnet18", compression=kw.pop("compression", "cphc"), rnn_hidden=32,
+                        rnn_layers=1, dropout=kw.pop("dropout", 0.5))
+    return TrainConfig(stage=kw.pop("stage", "initial"), data=tmp_data, width=kw.pop("width", 256), model=model,
+                       optim=optim, workers=kw.pop("workers", 0), **kw)
+
+
+@pytest.fixture
+def tiny_config():
+    return tiny_train_config

@@ -394,8 +394,9 @@ def train(
     start_epoch, step = 0, 0
     if resume and last_path.is_file():
         ckpt = load_checkpoint(last_path)
-        saved = ckpt["config"]
-        mine = cfg.identity()
+        saved, mine = dict(ckpt["config"]), cfg.identity()
+        # a resumed run may be extended to more epochs; everything else must match
+        saved["optim"] = {**saved.get("optim", {}), "epochs": cfg.optim.epochs}
         diff = sorted(k for k in mine if json.dumps(saved.get(k), sort_keys=True) != json.dumps(mine[k], sort_keys=True))
         if diff:
             raise ValueError(f"{last_path}: cannot resume, the config differs in {diff}")

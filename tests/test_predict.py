@@ -1,0 +1,115 @@
+"""Inference on panoramas (real ZInD images) and the cached evaluation."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from u2rle import geometry as g
+from u2rle.cli import main
+from u2rle.evaluate import evaluate_checkpoints
+from u2rle.model import build_model
+from u2rle.train import save_checkpoint
+
+from .conftest import tiny_train_config
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    """Untrained initial and refinement checkpoints (architecture and plumbing only)."""
+    root = tmp_path_factory.mktemp("ckpt")
+    out = {}
+    for stage in ("initial", "refine"):
+        torch.manual_seed(0)
+        cfg = tiny_train_config("synthetic:n=6,seed=5,val_size=3,test_size=3", stage=stage, width=256)
+        out[stage] = save_checkpoint(root / f"{stage}.pt", build_model(cfg.model), cfg)
+    return out
+
+
+def test_predict_real_panorama_end_to_end(checkpoints, zind_root, tmp_path):
+    image = next((zind_root / "000" / "panos").glob("*.jpg"))
+    out = tmp_path / "pred"
+    rc = main(["predict", str(image), "--initial", str(checkpoints["initial"]), "--refine",
+               str(checkpoints["refine"]), "--out", str(out), "--camera-height", "1.5"])
+    assert rc == 0
+    data = json.loads((out / f"{image.stem}.json").read_text())
+    w = data["width"]
+    assert w == 256
+    for key in ("floor_lat", "ceil_lat", "depth_m", "sigma", "uncertainty_m", "merged"):
+        assert len(data[key]) == w, key
+    floor = np.array(data["floor_lat"], float)
+    assert np.all(floor < 0) and np.all(np.array(data["ceil_lat"], float) > 0)
+    assert np.all(np.array(data["sigma"], float) > 0)
+    poly = np.array(data["polygon_m"])
+    assert poly.shape == (w, 2)
+    # the polygon is the floor boundary projected with the given camera height
+    np.testing.assert_allclose(np.linalg.norm(poly, axis=1), np.minimum(g.floor_lat_to_depth(floor, 1.5), 50),
+                               rtol=1e-3, atol=1e-3)
+    assert data["area_m2"] == pytest.approx(abs(g.polygon_area(poly)), rel=1e-3)
+    assert data["camera_height_m"] == 1.5 and data["policy"]["u_threshold"] == 0.2
+    assert data["stages"] == ["initial", "refine"]
+    assert isinstance(data["merged"][0], bool)
+    overlay = cv2.imread(str(out / f"{image.stem}_overlay.png"))
+    assert overlay.shape == (128, 256, 3)
+    assert cv2.imread(str(out / f"{image.stem}_topdown.png")) is not None
+
+
+def test_predict_bad_inputs_are_reported_and_others_processed(checkpoints, tmp_path, capsys):
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), np.full((64, 128, 3), 120, np.uint8))
+    square = tmp_path / "square.png"
+    cv2.imwrite(str(square), np.zeros((64, 64, 3), np.uint8))
+    junk = tmp_path / "junk.jpg"
+    junk.write_bytes(b"\x00\x01 not an image")
+    gray16 = tmp_path / "gray16.png"
+    cv2.imwrite(str(gray16), (np.arange(128 * 64).reshape(64, 128) * 7 % 65535).astype(np.uint16))
+    rc = main(["predict", str(good), str(square), str(junk), str(gray16), "--initial",
+               str(checkpoints["initial"]), "--out", str(tmp_path / "o")])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "square.png: not an equirectangular panorama: 64x64 is not 2:1" in err
+    assert "junk.jpg: not a readable image" in err
+    assert (tmp_path / "o" / "good.json").is_file() and (tmp_path / "o" / "gray16.json").is_file()
+    single = json.loads((tmp_path / "o" / "good.json").read_text())
+    assert single["stages"] == ["initial"] and not any(single["merged"])
+
+
+def test_predict_with_ground_truth_label(checkpoints, tmp_path):
+    from u2rle.data import open_dataset
+    from u2rle.data.horizonnet import write_horizonnet
+
+    ds = open_dataset("synthetic", n=1, seed=4)
+    write_horizonnet(ds, tmp_path / "hn", 256)
+    img = next((tmp_path / "hn" / "img").iterdir())
+    rc = main(["predict", str(img), "--initial", str(checkpoints["initial"]), "--out", str(tmp_path / "o"),
+               "--gt", str(tmp_path / "hn" / "label_cor")])
+    assert rc == 0 and (tmp_path / "o" / f"{img.stem}_topdown.png").is_file()
+
+
+def test_evaluate_caches_predictions(checkpoints, tmp_path, monkeypatch):
+    out = tmp_path / "eval"
+    res = evaluate_checkpoints(checkpoints["initial"], "synthetic:n=6,seed=5,val_size=3,test_size=3", "test",
+                               refine=checkpoints["refine"], out_dir=out, search="depth_err_mean")
+    assert set(res.rows) == {"initial", "refine", "merged"}
+    assert (out / "metrics.json").is_file() and (out / "depth_error.png").is_file()
+    table = (out / "table.md").read_text()
+    assert "| 1 | 2 | 3 |" in table and "2D IoU" in table
+    assert (out / "policy_search.json").is_file() and (out / "policy_heatmap.png").is_file()
+    # a second evaluation with another policy must not run a forward pass
+    import u2rle.inference as inf
+
+    def no_forward(*a, **k):
+        raise AssertionError("forward pass despite the cache")
+
+    monkeypatch.setattr(inf, "run_stage", no_forward)
+    from u2rle.merge import MergePolicy
+
+    again = evaluate_checkpoints(checkpoints["initial"], "synthetic:n=6,seed=5,val_size=3,test_size=3", "test",
+                                 refine=checkpoints["refine"], out_dir=out,
+                                 policy=MergePolicy(u_threshold=0.0, distance_threshold=0.0))
+    assert again.rows["merged"]["merged_frac"] == pytest.approx(1.0)
+    np.testing.assert_allclose(again.rows["merged"]["depth_err_mean"], again.rows["refine"]["depth_err_mean"])
