@@ -27,7 +27,8 @@ Distributions: ``uniform`` / ``loguniform`` ``[low, high]``, ``int`` ``[low, hig
 (inclusive), ``choice`` ``[values...]``, ``grid`` ``[values...]`` (every value, each
 crossed with ``num_samples`` draws of the rest; under Optuna a categorical). The
 ``paper`` starting point sets every sampled key the paper fixes (lambda 10, nu 5,
-stretch ``U(1, 2.5)``, merge 0.2 m / 5 m) to the paper's value.
+stretch ``U(1, 2.5)``, merge 0.2 m / 5 m) to the paper's value when the distribution
+admits it, and other keys to their first value.
 """
 
 from __future__ import annotations
@@ -97,6 +98,14 @@ class Distribution:
         if self.kind == "int":
             return optuna.distributions.IntDistribution(*self.args)
         return optuna.distributions.CategoricalDistribution(list(self.args))
+
+    def contains(self, value: Any) -> bool:
+        """Whether ``value`` lies in the distribution's support."""
+        if self.kind in ("choice", "grid"):
+            return value in self.args
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return False
+        return self.args[0] <= value <= self.args[1]
 
     def example(self) -> Any:
         """A representative value (for validating the key against the trial config)."""
@@ -186,10 +195,8 @@ class SearchSpace:
         if pts == "paper":
             point = {}
             for key, d in sampled.items():
-                if key in PAPER_DEFAULTS:
-                    point[key] = PAPER_DEFAULTS[key]
-                else:
-                    point[key] = d.example()
+                value = PAPER_DEFAULTS.get(key)
+                point[key] = value if value is not None and d.contains(value) else d.example()
             return [point] if point else []
         if not isinstance(pts, list):
             raise ConfigError(f"{self.path}: search.points_to_evaluate must be 'paper', 'none' or a list")
@@ -266,7 +273,31 @@ def load_space(path: str | Path) -> SearchSpace:
             raise ConfigError(f"{path}: space.{d.key}: {exc}") from exc
     for p in space.starting_points():
         space.trial_config(p)
+    if space.ablation is not None:
+        _check_ablation(space)
     return space
+
+
+def _check_ablation(space: SearchSpace) -> None:
+    ab = space.ablation
+    where = f"{space.path}: ablation"
+    if not isinstance(ab, dict) or set(ab) - {"seeds", "variants"}:
+        extra = sorted(set(ab) - {"seeds", "variants"}) if isinstance(ab, dict) else ab
+        raise ConfigError(f"{where}: expected 'seeds' and 'variants' (unknown: {extra})")
+    seeds = ab.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(x, int) and not isinstance(x, bool)
+                                                          for x in seeds):
+        raise ConfigError(f"{where}.seeds: expected a list of integers, got {seeds!r}")
+    variants = ab.get("variants")
+    if not isinstance(variants, dict) or not variants:
+        raise ConfigError(f"{where}.variants: expected a mapping of name -> overrides")
+    for name, ov in variants.items():
+        if not isinstance(ov, dict):
+            raise ConfigError(f"{where}.variants.{name}: expected a mapping of dotted keys to values")
+        try:
+            space.trial_config({}, [f"{k}={_yaml(v)}" for k, v in ov.items()])
+        except ConfigError as exc:
+            raise ConfigError(f"{where}.variants.{name}: {exc}") from exc
 
 
 def describe(space: SearchSpace) -> dict[str, Any]:

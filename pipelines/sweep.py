@@ -408,8 +408,8 @@ def run_sweep(
         test_metrics: dict[str, Any] = {}
         if best_trial_id:
             tracker.set_tags(parent_id, {"u2rle.best_trial_id": best_trial_id})
-            params = {f"best.merge.{k}": v for k, v in best_policy.items()}
-            params.update({f"best.{k}": v for k, v in (best.config or {}).items() if not k.startswith("_")})
+            params = {f"best.{k}": v for k, v in (best.config or {}).items() if not k.startswith("_")}
+            params.update({f"best.merge.{k}": v for k, v in best_policy.items()})  # the policy the trial used
             tracker.log_params(parent_id, params)
             tracker.log_metrics(parent_id, {k: v for k, v in best_metrics.items()
                                             if k.startswith(("val/", "val_initial/", "val_refine/", "objective"))})
