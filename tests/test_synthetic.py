@@ -128,6 +128,17 @@ def test_access_order_does_not_matter():
     assert not np.array_equal(forward[0].polygon_m, open_synthetic(n=12, seed=5)[0].polygon_m)
 
 
+def test_same_scene_at_every_width():
+    """A sample rendered at 256 px looks like its 1024 px render scaled down (textures included)."""
+    ds = open_synthetic(n=4, seed=8)
+    for i in range(4):
+        room = ds[i].render.room
+        small = render_room(room, 256, degrade=False).astype(np.float32)
+        down = cv2.resize(render_room(room, 1024, degrade=False), (256, 128), interpolation=cv2.INTER_AREA)
+        other = render_room(ds[(i + 1) % 4].render.room, 256, degrade=False).astype(np.float32)
+        assert np.abs(down - small).mean() < 10.0 < np.abs(other - small).mean()
+
+
 def test_furniture_keeps_room_and_ground_truth():
     with_f = open_synthetic(n=10, seed=2)
     without = open_synthetic(n=10, seed=2, furniture=False)
@@ -197,34 +208,45 @@ def test_wall_hits_agree_with_geometry():
         np.testing.assert_allclose(a + u[:, None] * (b - a), t[:, None] * dirs, atol=1e-9)
 
 
-def test_rgb_edges_sit_on_the_ground_truth():
-    """Without furniture, the picture steps sharply at the GT floor and ceiling rows.
+def _boundary_steps(sample, width: int, degrade: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Vertical grey steps around the GT rows: ``(9, W)`` for the floor and the ceiling line.
 
-    Per column: a step of more than 8 grey levels within 1 px of the GT boundary. Per room:
-    the median step, as a function of the offset from the GT row, peaks at the GT row
-    (baseboards and crown mouldings add their own edges a few pixels away).
+    Row ``k`` holds the step between image rows ``g + k - 4`` and ``g + k - 3``, ``g`` the
+    last wall row (floor line) or the last ceiling row (ceiling line): row 4 is the GT step.
     """
-    width, h = 512, 256
-    n = 16
-    ds = open_synthetic(n=n, seed=11, furniture=False)
+    h = width // 2
     lat = geometry.row_to_lat(np.arange(h), h)
+    img = sample.load_image(width) if degrade else render_room(sample.render.room, width, degrade=False)
+    step = np.abs(np.diff(img.astype(np.float32).mean(axis=2), axis=0))  # (H - 1, W)
+    floor_lat, ceil_lat, _ = sample.columns(width)
+    last_wall = (lat[:, None] >= floor_lat[None]).sum(axis=0) - 1
+    last_ceil = (lat[:, None] > ceil_lat[None]).sum(axis=0) - 1
     cols = np.arange(width)
-    strong = {"floor": [], "ceiling": []}
-    peaks = {"floor": [], "ceiling": []}
-    for i in range(n):
-        s = ds[i]
-        grey = s.load_image(width).astype(np.float32).mean(axis=2)
-        step = np.abs(np.diff(grey, axis=0))  # step[r] = |row r+1 - row r|, (H-1, W)
-        floor_lat, ceil_lat, _ = s.columns(width)
-        last_wall = (lat[:, None] >= floor_lat[None]).sum(axis=0) - 1  # GT step: last wall row -> floor
-        last_ceil = (lat[:, None] > ceil_lat[None]).sum(axis=0) - 1  # GT step: ceiling -> first wall row
-        for key, rows in (("floor", last_wall), ("ceiling", last_ceil)):
-            at = np.stack([step[np.clip(rows + k, 0, h - 2), cols] for k in range(-4, 5)])  # (9, W)
-            strong[key].append(np.mean(at[3:6].max(axis=0) > 8.0))
-            peaks[key].append(int(np.argmax(np.median(at, axis=1))) - 4)
+    return tuple(
+        np.stack([step[np.clip(g + k, 0, h - 2), cols] for k in range(-4, 5)]) for g in (last_wall, last_ceil)
+    )
+
+
+def test_rgb_edges_sit_on_the_ground_truth():
+    """Without furniture, the picture steps at the GT floor and ceiling rows, not a pixel off.
+
+    Clean render: the GT step is at least twice the steps 1-2 px further into the floor
+    (resp. the ceiling), where no structural edge lies (baseboards and crown mouldings sit
+    on the wall side). Full camera model (blur, noise, JPEG): a step of more than 8 grey
+    levels within 1 px of the GT row.
+    """
+    width = 512
+    ds = open_synthetic(n=16, seed=11, furniture=False)
+    exact, strong = {"floor": [], "ceiling": []}, {"floor": [], "ceiling": []}
+    for i in range(16):
+        floor, ceil = _boundary_steps(ds[i], width, degrade=False)
+        exact["floor"].append(np.mean(floor[4] > 2.0 * floor[5:7].max(axis=0)))
+        exact["ceiling"].append(np.mean(ceil[4] > 2.0 * ceil[2:4].max(axis=0)))
+        floor, ceil = _boundary_steps(ds[i], width, degrade=True)
+        strong["floor"].append(np.mean(floor[3:6].max(axis=0) > 8.0))
+        strong["ceiling"].append(np.mean(ceil[3:6].max(axis=0) > 8.0))
+    assert np.mean(exact["floor"]) > 0.9 and np.mean(exact["ceiling"]) > 0.9, exact
     assert np.mean(strong["floor"]) > 0.9 and np.mean(strong["ceiling"]) > 0.85, strong
-    for key in peaks:
-        assert np.mean(np.abs(peaks[key]) <= 1) >= 0.9, (key, peaks[key])
 
 
 def test_stretched_labels_match_the_stretched_room():

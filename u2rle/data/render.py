@@ -83,7 +83,8 @@ class WallFeature:
     """A door or window on edge ``edge`` (vertex ``edge`` -> ``edge + 1`` of the polygon).
 
     ``f0 < f1`` are fractions along the edge (so they survive scaling), ``z0 < z1`` heights
-    above the floor in metres. ``kind``: ``"door"``, ``"window"`` or ``"glass_door"``.
+    above the floor in metres. ``kind``: ``"door"``, ``"window"``, ``"glass_door"`` or
+    ``"opening"`` (a doorway into a dimmer room; the layout still closes across it).
     """
 
     kind: str
@@ -134,6 +135,8 @@ class Style:
     sun_elev: float = 0.6
     sun_gain: float = 0.6
     window_gain: float = 1.1
+    window_glow: float = 0.1
+    window_haze: float = 0.4
     exposure: float = 1.0
     white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
     vertical_grad: float = 0.0
@@ -263,7 +266,7 @@ def random_style(rng: np.random.Generator) -> Style:
     pal = _FLOOR_PALETTES[floor_kind]
     floor_rgb = _jitter(rng, pal[rng.integers(len(pal))], 0.12)
     wall_rgb = _jitter(rng, _WALL_PALETTE[rng.choice(len(_WALL_PALETTE), p=_WALL_P)], 0.03, 0.008)
-    ceiling = np.clip(np.array([0.94, 0.94, 0.93]) * rng.uniform(0.88, 1.0), 0, 1)
+    ceiling = np.clip(np.array([0.94, 0.94, 0.93]) * rng.uniform(0.8, 0.98), 0, 1)  # lit indirectly
     if rng.random() < 0.7:
         base = np.clip(np.array(wall_rgb) * 1.03 + 0.03, 0, 1)
     else:
@@ -307,14 +310,16 @@ def random_style(rng: np.random.Generator) -> Style:
         sun_elev=float(rng.uniform(0.35, 0.9)),
         sun_gain=float(rng.uniform(0.2, 0.5)),
         window_gain=float(rng.uniform(1.1, 1.5)),
-        exposure=float(rng.uniform(0.9, 1.12)),
+        window_glow=float(rng.uniform(0.0, 0.2)),
+        window_haze=float(rng.uniform(0.2, 0.85)),
+        exposure=float(rng.uniform(0.88, 1.08)),
         white_balance=tuple(float(v) for v in 1.0 + rng.normal(0.0, 0.015, 3)),
         vertical_grad=float(rng.uniform(-0.12, 0.12)),
         noise=float(rng.uniform(0.8, 4.0)),
         blur=float(rng.uniform(0.3, 0.9)),
         jpeg=int(rng.integers(65, 93)) if rng.random() < 0.75 else 0,
-        nadir=bool(rng.random() < 0.6),
-        nadir_lat_deg=float(rng.uniform(-86.0, -83.0)),
+        nadir=bool(rng.random() < 0.7),
+        nadir_lat_deg=float(rng.uniform(-85.0, -80.0)),
     )
 
 
@@ -522,6 +527,13 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
         wall_pt = poly[edge] + (s / lengths[edge])[:, None] * e[edge]
         dl = np.min(np.linalg.norm(wall_pt[:, None, :] - room.lights[None], axis=2), axis=1)
         col_f = col_f * (1.0 + st.lamp_gain * np.exp(-(dl**2) / (2 * 1.5**2)))
+    windows = [f for f in room.features if f.kind in ("window", "glass_door")]
+    if windows:  # daylight: walls are brighter near windows (distance along the perimeter)
+        centres = np.array([offsets[f.edge] + 0.5 * (f.f0 + f.f1) * lengths[f.edge] for f in windows])
+        dw = np.abs(pos[:, None] - centres[None, :])
+        dw = np.minimum(dw, total - dw).min(axis=1)
+        col_f = col_f * (1.0 + st.window_glow * np.exp(-dw / 1.2))
+    col_f = np.minimum(col_f, 1.12)  # keep white walls from burning out entirely
     row_f = (1.0 - st.ambient_ao * np.exp(-(hc - z) / 0.14) - 0.25 * st.ambient_ao * np.exp(-z / 0.12)) * (
         1.0 + st.vertical_grad * (z / hc - 0.5)
     )
@@ -529,7 +541,7 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
 
     tsz = max(8, int(round(textures.pattern("plaster").shape[0] * k / textures.PATTERN_PX_PER_M / 4)) * 4)
     pl = 1.0 + st.wall_uneven * _resized("plaster", tsz, tsz)
-    grey = shade * textures.tile_to(pl, (hs, ws), tuple(rng.integers(0, 10_000, 2)))
+    grey = shade * textures.tile_to(pl, (hs, ws), tuple((rng.random(2) * tsz).astype(int)))
     img = _colour_u8(grey, _bgr(st.wall_rgb, st))
 
     # baseboard (and a crown moulding): rows near the floor / ceiling
@@ -555,12 +567,14 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
         c0, c1 = int(round(x0)), int(round(x1))
         r0 = int(round((hc - f.z1) * k))
         r1 = int(round((hc - f.z0) * k))
+        vals = rng.random(6)  # drawn before any skip: the same draws at every width
         if c1 - c0 < 3 or r1 - r0 < 3:
             continue
         fw, fh = c1 - c0, r1 - r0
         cols = np.arange(c0, c1) % ws
-        vals = rng.random(4)
-        if f.kind == "door":
+        if f.kind == "opening":
+            img[r0:r1, cols] = _opening(room, f, fh, fw, k, col_f[cols], vals)
+        elif f.kind == "door":
             shade_d = textures.door_image(fh, fw, f.variant, vals)
             gy = int(vals[1] * fh)
             gr = np.roll(_resized("grain", max(4, fw // 4 * 4), max(4, fh // 4 * 4)), gy, axis=0)
@@ -575,9 +589,10 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
                 fw,
                 frame_px,
                 mull,
-                tuple(rng.integers(0, 1000, 2)),
+                (int(vals[4] * 1000), int(vals[5] * 1000)),
                 np.asarray(st.frame_rgb, np.float32),
                 st.window_gain,
+                st.window_haze,
             )
             win = win[..., ::-1] * np.asarray(st.white_balance[::-1], np.float32)
             # the frame takes the room's light; the view out stays bright
@@ -589,6 +604,48 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
                     np.full((sill, 1), 1.05) * col_f[cols][None, :], _bgr(st.frame_rgb, st)
                 )
     return img, k
+
+
+def _opening(
+    room: Room, f: WallFeature, fh: int, fw: int, k: float, col_f: np.ndarray, vals: np.ndarray
+) -> np.ndarray:
+    """A doorway into a dimmer room: its floor, its far wall and a casing, ``(fh, fw, 4)`` uint8.
+
+    The far room's floor line is drawn where a wall ``depth`` metres behind the opening
+    would appear from the camera: ``z = h_cam * depth / (d + depth)`` on the opening's plane,
+    ``d`` the camera's distance to it.
+    """
+    st = room.style
+    poly = room.polygon
+    a, b = poly[f.edge], poly[(f.edge + 1) % len(poly)]
+    d = float(np.linalg.norm(a + 0.5 * (f.f0 + f.f1) * (b - a)))
+    depth = 1.5 + 3.0 * float(vals[2])
+    z_line = room.camera_height * depth / (d + depth)
+    z = f.z1 - (np.arange(fh) + 0.5) / k  # heights of the rows
+    dim = 0.45 + 0.35 * float(vals[3])
+    far_floor = (z < z_line)[:, None]
+    # far floor darkens with distance (towards the line), the far wall is lit from the side
+    floor_grey = dim * (0.75 + 0.25 * np.clip(1.0 - z / max(z_line, 1e-3), 0, 1))
+    wall_grey = dim * (0.9 + 0.2 * np.linspace(0.0, 1.0, fw))[None, :] * np.ones((fh, 1))
+    img = np.where(
+        far_floor[..., None],
+        _colour_u8(np.broadcast_to(floor_grey[:, None], (fh, fw)), _bgr(st.floor_rgb, st)),
+        _colour_u8(wall_grey, _bgr(st.wall_rgb, st)),
+    )
+    line = int(np.clip(np.searchsorted(-z, -z_line), 0, fh - 1))
+    img[max(0, line - 1) : line + 1] = (img[max(0, line - 1) : line + 1] * 0.7).astype(np.uint8)
+    casing = max(1, int(round(0.06 * k)))
+    frame = _colour_u8(np.ones((1, 1)) * 1.03, _bgr(st.frame_rgb, st))[0, 0]
+    img[:casing] = frame
+    img[:, :casing] = frame
+    img[:, fw - casing :] = frame
+    img[: casing + 1, casing : fw - casing] = (img[: casing + 1, casing : fw - casing] * 0.85).astype(
+        np.uint8
+    )
+    shade = np.clip(col_f, 0.5, 1.5).astype(np.float32)[None, :, None]
+    frame_mask = np.zeros((fh, fw, 1), bool)
+    frame_mask[:casing] = frame_mask[:, :casing] = frame_mask[:, fw - casing :] = True
+    return np.where(frame_mask, (img * shade).clip(0, 255).astype(np.uint8), img)
 
 
 def _lightmap(
@@ -632,7 +689,7 @@ def _lightmap(
             poly = room.polygon
             lengths, _, _ = _perimeter(poly)
             for f in room.features:
-                if f.kind == "door":
+                if f.kind not in ("window", "glass_door"):
                     continue
                 a, b = poly[f.edge], poly[(f.edge + 1) % len(poly)]
                 e = (b - a) / lengths[f.edge]
@@ -680,7 +737,7 @@ def _surface(
         pw = max(8, int(round(pat.shape[1] * k / textures.PATTERN_PX_PER_M * along / 4)) * 4)
         ph = max(8, int(round(pat.shape[0] * k / textures.PATTERN_PX_PER_M * across / 4)) * 4)
         tile = 1.0 + st.floor_contrast * (_resized(st.floor_kind, pw, ph) - 0.5)
-        grey = textures.tile_to(tile, (h, w), tuple(rng.integers(0, 10_000, 2)))
+        grey = textures.tile_to(tile, (h, w), (int(rng.random() * ph), int(rng.random() * pw)))
         grey *= light
         levels = [_colour_u8(grey, _bgr(st.floor_rgb, st))]
         for _ in range(2):
@@ -691,7 +748,7 @@ def _surface(
         return levels, k, qmin
     tsz = max(8, int(round(textures.pattern("plaster").shape[0] * k / textures.PATTERN_PX_PER_M / 4)) * 4)
     grey = textures.tile_to(
-        1.0 + 0.012 * _resized("plaster", tsz, tsz), (h, w), tuple(rng.integers(0, 10_000, 2))
+        1.0 + 0.012 * _resized("plaster", tsz, tsz), (h, w), tuple((rng.random(2) * tsz).astype(int))
     )
     img = _colour_u8(light * grey, _bgr(st.ceiling_rgb, st))
     # lamps: bright discs with a darker rim
@@ -791,7 +848,7 @@ def render_room(room: Room, width: int, layers: str = "rgb", degrade: bool = Tru
         return labels
 
     scale = max(width / 1024.0, 0.25)  # texel densities follow the panorama's resolution
-    rng = np.random.default_rng([room.seed, width])
+    rng = np.random.default_rng([room.seed])  # scene choices: the same at every width
     st = room.style
     atlas = _Atlas()
     wall_img, kw = _wall_strip(room, scale, rng)
@@ -882,7 +939,8 @@ def render_room(room: Room, width: int, layers: str = "rgb", degrade: bool = Tru
     img = cv2.remap(tex, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     if not degrade:
         return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    return _camera(cv2.cvtColor(img, cv2.COLOR_BGRA2BGR), st, width, rng, grid)
+    camera_rng = np.random.default_rng([room.seed, width])
+    return _camera(cv2.cvtColor(img, cv2.COLOR_BGRA2BGR), st, width, camera_rng, grid)
 
 
 def _sorted_boxes(room: Room) -> list[Box]:

@@ -18,9 +18,17 @@ change ``polygon_m`` (as in furnished Structured3D); ``occluders_m`` is empty.
 Room types (``meta["room_type"]``): ``rectangle``, ``L``, ``T``, ``U``, ``manhattan`` (other
 rectilinear rooms, 6 to 14 corners), ``non_manhattan`` (angled walls) and ``open_space``
 (large open plans, up to 15 m). ``profile`` sets the mix and the sizes, hence the
-distribution of per-column wall distance: ``"default"`` is close to ZInD's imbalance
-(about 90 % of columns within 4 m, a tail past 10 m), ``"far"`` puts most columns beyond
-4 m and many beyond 7 m. Measure them with ``python -m u2rle.data.synthetic --stats``.
+distribution of per-column wall distance: ``"default"`` is close to ZInD's imbalance,
+``"far"`` is for distant-wall studies. Measured over 400 rooms (seed 0, ``--stats``):
+
+=========  ===========  ==========  ===========  ========  =========================
+profile    <= 4 m       > 7 m       > 10 m       max       room types
+=========  ===========  ==========  ===========  ========  =========================
+default    89.3 %       1.4 %       0.04 %       11.5 m    40 % rectangles, 10 % open
+far        36.0 %       28.3 %      7.7 %        18.6 m    24 % rectangles, 30 % open
+=========  ===========  ==========  ===========  ========  =========================
+
+Re-measure with ``python -m u2rle.data.synthetic --stats [--n 400]``.
 """
 
 from __future__ import annotations
@@ -374,6 +382,9 @@ def _features(
     for _ in range(n_doors):
         z1 = min(hc - 0.12, rng.uniform(2.0, 2.15))
         place("door", rng.uniform(0.75, 0.95), 0.0, z1, int(rng.choice([0, 2, 4], p=[0.3, 0.2, 0.5])))
+    n_open = int(rng.random() < 0.3) + int(big and rng.random() < 0.6)
+    for _ in range(n_open):
+        place("opening", rng.uniform(0.8, 1.6), 0.0, min(hc - 0.1, rng.uniform(2.0, 2.3)), 0)
     if rng.random() < 0.12 + 0.2 * big:
         place("glass_door", rng.uniform(1.4, 2.4), 0.0, min(hc - 0.12, rng.uniform(2.0, 2.2)), 0)
     n_win = int(rng.choice([0, 1, 2, 3, 4], p=[0.15, 0.35, 0.3, 0.14, 0.06])) + 2 * big
@@ -545,7 +556,8 @@ def generate_room(
         "n_corners": int(len(polygon)),
         "manhattan": is_manhattan(polygon),
         "area_m2": float(abs(geometry.polygon_area(polygon))),
-        "n_doors": sum(f.kind != "window" for f in features),
+        "n_doors": sum(f.kind in ("door", "glass_door") for f in features),
+        "n_openings": sum(f.kind == "opening" for f in features),
         "n_windows": sum(f.kind == "window" for f in features),
         "furniture": [b.kind for b in room.boxes],
         "floor": style.floor_kind,

@@ -231,17 +231,20 @@ def window_image(
     offset: tuple[int, int],
     frame_rgb: np.ndarray,
     brightness: float,
+    haze: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A bright window with frame and mullions: ``(h, w, 3)`` RGB float32 and a frame mask.
 
-    ``mullions = (n_vertical, n_horizontal)`` inner bars; ``offset`` picks the view. The
-    ``(h, w)`` bool mask marks the frame and bars (lit by the room, not by the outside).
+    ``mullions = (n_vertical, n_horizontal)`` inner bars; ``offset`` picks the view;
+    ``haze`` in [0, 1] washes the view out towards white (indoor exposure blows windows
+    out). The ``(h, w)`` bool mask marks the frame and bars (lit by the room, not the sky).
     """
     view = pattern("outdoor")
     vy = offset[0] % max(1, view.shape[0] // 3)
     vx = offset[1] % view.shape[1]
     src = np.roll(view, -vx, axis=1)[vy:]
-    img = cv2.resize(np.ascontiguousarray(src), (w, h), interpolation=cv2.INTER_LINEAR) * brightness
+    img = cv2.resize(np.ascontiguousarray(src), (w, h), interpolation=cv2.INTER_LINEAR)
+    img = (img * (1.0 - haze) + haze) * brightness
     f = max(1, frame_px)
     bar = max(1, f // 2)
     mask = np.zeros((h, w), bool)
