@@ -6,7 +6,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from u2rle.config import to_dict
 
 from pipelines.space import load_space
 from pipelines.tracking import Tracker, default_tracking_uri, flatten_params
@@ -33,7 +32,7 @@ def run_local_trial(space_path: str | Path, overrides: list[str] = (), tracking_
     tracker = Tracker(tracking_uri or default_tracking_uri(storage), experiment or space.name)
     run_id = tracker.start_run(name, {"u2rle.role": "trial", "u2rle.trial_id": name, "u2rle.mode": "local",
                                       "u2rle.space": str(space_path)})
-    tracker.log_params(run_id, flatten_params(to_dict(cfg)))
+    tracker.log_params(run_id, flatten_params(cfg.resolved()))
     tracker.log_params(run_id, {f"sampled.{k}": v for k, v in params.items()})
     step = [0]
 

@@ -29,18 +29,24 @@ from typing import Any
 
 from ray.tune import Callback
 
-from u2rle.config import to_dict
 
 from pipelines.space import SearchSpace, describe, load_space
 from pipelines.tracking import Tracker, default_tracking_uri, flatten_params, is_remote_uri
 
-__all__ = ["SweepResult", "run_sweep", "check_cluster_reach", "tune_trial"]
+__all__ = ["SweepResult", "ClusterUnreachable", "run_sweep", "check_cluster_reach", "tune_trial"]
 
 log = logging.getLogger(__name__)
 
 RAY_BOOKKEEPING = {"time_this_iter_s", "time_total_s", "timestamp", "training_iteration", "pid", "hostname",
                    "node_ip", "done", "time_since_restore", "iterations_since_restore", "checkpoint_dir_name",
                    "date", "trial_id", "experiment_tag", "should_checkpoint", "config"}
+
+
+STATE_SYNC_PERIOD_S = 5
+
+
+class ClusterUnreachable(ValueError):
+    """The storage path or the tracking store cannot be reached from every node."""
 
 
 @dataclass
@@ -152,7 +158,7 @@ class MlflowDriverCallback(Callback):
             self._runs[trial.trial_id] = run_id
             try:
                 cfg = resolve_trial_config(self.base, dict(trial.config))
-                self.tracker.log_params(run_id, flatten_params(to_dict(cfg)))
+                self.tracker.log_params(run_id, flatten_params(cfg.resolved()))
             except Exception as exc:  # noqa: BLE001 - a bad config fails the trial, not the logging
                 self.tracker.set_tags(run_id, {"u2rle.config_error": str(exc)})
             self.tracker.log_params(run_id, {f"sampled.{k}": v for k, v in params.items()})
@@ -254,6 +260,21 @@ def check_cluster_reach(storage: Path, tracking_uri: str) -> list[str]:
     return problems
 
 
+def check_tracking_server(uri: str, timeout_s: float = 10.0) -> None:
+    """Fail fast (instead of MLflow's long retries) when an HTTP tracking server is down."""
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout_s) as r:
+            if r.status == 200:
+                return
+            problem = f"HTTP {r.status}"
+    except OSError as exc:
+        problem = str(exc)
+    raise ClusterUnreachable(f"the MLflow tracking server {uri} does not answer ({problem}); start one with "
+                             "`u2rle mlflow-server` or `mlflow server --host 127.0.0.1 --port PORT`")
+
+
 # --------------------------------------------------------------------------------------
 # The driver
 # --------------------------------------------------------------------------------------
@@ -345,13 +366,15 @@ def run_sweep(
     space.trial_config({}, overrides)  # fail before starting anything if the overrides are bad
     os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "2")  # save the experiment often: resumable
 
+    if is_remote_uri(tracking_uri):
+        check_tracking_server(tracking_uri)
     started_ray = _init_ray(address, num_cpus)
-    tracker = Tracker(tracking_uri, experiment)
     try:
         if address:
             problems = check_cluster_reach(storage, tracking_uri)
             if problems:
-                raise RuntimeError("the cluster cannot run this sweep:\n  - " + "\n  - ".join(problems))
+                raise ClusterUnreachable("the cluster cannot run this sweep:\n  - " + "\n  - ".join(problems))
+        tracker = Tracker(tracking_uri, experiment)
         parent_tags = {"u2rle.role": role, "u2rle.sweep": name, "u2rle.space": str(space_path)}
         parent_id = tracker.start_run(name, parent_tags, reuse_tags={"u2rle.sweep": name, "u2rle.role": role})
         tracker.log_params(parent_id, {"space_file": str(space_path), "overrides": " ".join(overrides),
@@ -387,7 +410,10 @@ def run_sweep(
                 run_config=tune.RunConfig(
                     name=name, storage_path=str(storage), callbacks=[callback],
                     failure_config=tune.FailureConfig(max_failures=space.failure.max_failures),
-                    checkpoint_config=tune.CheckpointConfig(num_to_keep=1), verbose=1),
+                    checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
+                    # experiment state reaches the storage every few seconds (Tune's default
+                    # is 300 s): a killed driver resumes without re-running finished trials
+                    sync_config=tune.SyncConfig(sync_period=STATE_SYNC_PERIOD_S), verbose=1),
             )
         grid = tuner.fit()
 

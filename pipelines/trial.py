@@ -106,6 +106,12 @@ class TrialConfig:
         data["stage"] = stage
         return from_dict(TrainConfig, data, f"{where}: {stage}")
 
+    def resolved(self) -> dict[str, Any]:
+        """Both stages' full configs and the merge, as plain data (what the trial runs)."""
+        return {"initial": to_dict(self.stage_config("initial")), "refine": to_dict(self.stage_config("refine")),
+                "merge": to_dict(self.merge), "overlays": self.overlays, "test": self.test,
+                "inject_failure": self.inject_failure}
+
     def validate(self, where: str = "trial") -> TrialConfig:
         self.stage_config("initial", where)
         self.stage_config("refine", where)
