@@ -34,7 +34,7 @@ def test_predict_real_panorama_end_to_end(checkpoints, zind_root, tmp_path):
     image = next((zind_root / "000" / "panos").glob("*.jpg"))
     out = tmp_path / "pred"
     rc = main(["predict", str(image), "--initial", str(checkpoints["initial"]), "--refine",
-               str(checkpoints["refine"]), "--out", str(out), "--camera-height", "1.5"])
+               str(checkpoints["refine"]), "--out", str(out), "--camera-height", "1.5", "--always-refine"])
     assert rc == 0
     data = json.loads((out / f"{image.stem}.json").read_text())
     w = data["width"]
@@ -56,6 +56,24 @@ def test_predict_real_panorama_end_to_end(checkpoints, zind_root, tmp_path):
     overlay = cv2.imread(str(out / f"{image.stem}_overlay.png"))
     assert overlay.shape == (128, 256, 3)
     assert cv2.imread(str(out / f"{image.stem}_topdown.png")) is not None
+
+
+def test_skipping_the_refinement_forward_changes_nothing(checkpoints, zind_root):
+    from u2rle.data.sample import read_panorama
+    from u2rle.merge import MergePolicy
+    from u2rle.predict import Predictor
+
+    image = read_panorama(next((zind_root / "000" / "panos").glob("*.jpg")))
+    for policy in (MergePolicy(), MergePolicy(u_threshold=0.0, distance_threshold=0.5)):
+        lazy = Predictor(checkpoints["initial"], checkpoints["refine"], policy).predict_image(image)
+        full = Predictor(checkpoints["initial"], checkpoints["refine"], policy,
+                         always_refine=True).predict_image(image)
+        np.testing.assert_array_equal(lazy.floor_lat, full.floor_lat)
+        np.testing.assert_array_equal(lazy.merged, full.merged)
+        assert lazy.area_m2 == full.area_m2
+    # the paper's policy merges nothing for an untrained model (walls ~2.7 m away): skipped
+    assert "skipped" in Predictor(checkpoints["initial"], checkpoints["refine"]).predict_image(image).stages[1]
+    assert full.merged.any() and full.stages == ["initial", "refine"]
 
 
 def test_predict_bad_inputs_are_reported_and_others_processed(checkpoints, tmp_path, capsys):

@@ -178,6 +178,8 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--precision", choices=["fp32", "bf16", "fp16"], default="fp32")
     p.add_argument("--channels-last", action="store_true")
     p.add_argument("--device", default="auto")
+    p.add_argument("--always-refine", action="store_true",
+                   help="run the refinement stage even where no column would be merged (same result, slower)")
     p.set_defaults(func=_cmd_predict)
 
 
@@ -185,7 +187,8 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     from u2rle.predict import Predictor, load_policy, predict_files
 
     predictor = Predictor(args.initial, args.refine, load_policy(args.policy), width=args.width, device=args.device,
-                          precision=args.precision, channels_last=args.channels_last)
+                          precision=args.precision, channels_last=args.channels_last,
+                          always_refine=args.always_refine)
     status = predict_files(predictor, args.images, args.out, args.camera_height, args.gt)
     failed = {k: v for k, v in status.items() if v != "ok"}
     for image, msg in failed.items():

@@ -116,11 +116,13 @@ class Predictor:
         refine: refinement-stage checkpoint, or ``None`` for the initial stage alone.
         policy: the merge policy (default: the paper's thresholds 0.2 m / 5 m).
         width: input width (default: the width the initial stage was trained at).
+        always_refine: run the refinement stage even when the policy would merge no
+            column of a panorama (by default that forward pass is skipped: same output).
     """
 
     def __init__(self, initial: str | Path, refine: str | Path | None = None, policy: MergePolicy | None = None,
                  width: int | None = None, device: str = "auto", precision: str = "fp32",
-                 channels_last: bool = False) -> None:
+                 channels_last: bool = False, always_refine: bool = False) -> None:
         self.device = resolve_device(device)
         self.initial, ckpt = model_from_checkpoint(initial, self.device)
         if "sigma" not in self.initial.outputs:
@@ -132,6 +134,7 @@ class Predictor:
         self.policy = policy or MergePolicy()
         self.precision = precision
         self.channels_last = channels_last
+        self.always_refine = always_refine
         if channels_last:
             for m in (self.initial, self.refine):
                 if m is not None:
@@ -149,12 +152,18 @@ class Predictor:
         floor, ceil, depth_head = init["floor"], init["ceil"], init["depth"]
         merged = np.zeros(self.width, bool)
         if self.refine is not None:
-            ref = {k: v[0] for k, v in forward_images(self.refine, x, self.device, self.precision,
-                                                      self.channels_last).items()}
-            floor, merged = self.policy.apply(init["floor"], ref["floor"], init["sigma"], camera_height_m)
-            ceil = np.where(merged, ref["ceil"], init["ceil"])
-            depth_head = np.where(merged, ref["depth"], init["depth"])
-            stages.append("refine")
+            # the merge decision depends on the initial stage alone: when no column would
+            # take the refinement, its forward pass is skipped (the result is identical)
+            merged = self.policy.merge_mask(init["floor"], init["sigma"], camera_height_m)
+            if merged.any() or self.always_refine:
+                ref = {k: v[0] for k, v in forward_images(self.refine, x, self.device, self.precision,
+                                                          self.channels_last).items()}
+                floor, merged = self.policy.apply(init["floor"], ref["floor"], init["sigma"], camera_height_m)
+                ceil = np.where(merged, ref["ceil"], init["ceil"])
+                depth_head = np.where(merged, ref["depth"], init["depth"])
+                stages.append("refine")
+            else:
+                stages.append("refine (skipped: no column qualified)")
         depth = np.minimum(geometry.floor_lat_to_depth(floor, camera_height_m), MAX_DEPTH_M)
         polygon = depth[:, None] * geometry.lon_to_dir(geometry.column_lons(self.width))
         simplified = shapely.Polygon(polygon).simplify(SIMPLIFY_TOLERANCE_M, preserve_topology=True)
