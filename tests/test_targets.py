@@ -68,7 +68,7 @@ def test_deterministic_by_seed_epoch_index_and_workers():
     ds = LayoutTargets(_samples(), 128, augment_cfg=cfg, seed=11)
     first = [ds[i]["depth"] for i in range(len(ds))]
     again = [ds[i]["depth"] for i in reversed(range(len(ds)))][::-1]
-    for a, b in zip(first, again):
+    for a, b in zip(first, again, strict=True):
         torch.testing.assert_close(a, b)
     ds.set_epoch(1)
     assert not torch.allclose(ds[0]["depth"], first[0])

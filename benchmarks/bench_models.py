@@ -1,0 +1,276 @@
+"""Model speed and memory cases (one process per case; ``run_all.py`` runs them all).
+
+    python benchmarks/bench_models.py speed --backbone resnet50 --compression hcm --width 1024
+    python benchmarks/bench_models.py two_stage [--checkpoint-dir DIR]
+    python benchmarks/bench_models.py train_memory --compression cphc
+    python benchmarks/bench_models.py loader
+
+Each prints JSON records (name, value, unit, config, env, peak RSS) and writes them to --out.
+Times are medians of ``--repeats`` runs after a warm-up; every ratio is taken between
+medians measured in the same process, interleaved run by run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from common import emit, median, peak_rss_gb, record, timed
+
+from u2rle.losses import initial_loss
+from u2rle.model import build_model, count_parameters
+
+
+def _targets(b: int, w: int) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    return {
+        "floor": -0.2 - 0.5 * torch.rand(b, w, generator=g),
+        "ceil": 0.2 + 0.5 * torch.rand(b, w, generator=g),
+        "depth": 1.0 + 4.0 * torch.rand(b, w, generator=g),
+        "corner": torch.rand(b, w, generator=g),
+        "valid": torch.ones(b, w, dtype=torch.bool),
+    }
+
+
+def case_speed(args) -> list[dict]:
+    w, h = args.width, args.width // 2
+    model = build_model(stage="initial", backbone=args.backbone, compression=args.compression)
+    cfg = {"backbone": args.backbone, "compression": args.compression, "input": f"{h}x{w}", "precision": "fp32",
+           "params_m": round(count_parameters(model) / 1e6, 2)}
+    x1 = torch.rand(1, 3, h, w)
+    x2 = torch.rand(2, 3, h, w)
+    tgt = _targets(2, w)
+
+    def fwd():
+        model.eval()
+        with torch.no_grad():
+            model(x1)
+
+    def fwd_bwd():
+        model.train()
+        model.zero_grad(set_to_none=True)
+        loss, _ = initial_loss(model(x2), tgt)
+        loss.backward()
+
+    tag = f"{args.backbone}-{args.compression}-{h}x{w}"
+    f = timed(fwd, args.repeats)
+    fb = timed(fwd_bwd, args.repeats)
+    rss = peak_rss_gb()
+    return [
+        record(f"forward_b1_s/{tag}", median(f), "s", {**cfg, "batch": 1}, runs=f, peak_rss_gb=rss),
+        record(f"forward_backward_b2_s/{tag}", median(fb), "s", {**cfg, "batch": 2}, runs=fb, peak_rss_gb=rss),
+    ]
+
+
+def _load_or_build(stage: str, ckpt_dir: Path | None, **kw):
+    if ckpt_dir is not None and (ckpt_dir / f"{stage}.pt").is_file():
+        from u2rle.train import model_from_checkpoint
+
+        return model_from_checkpoint(ckpt_dir / f"{stage}.pt")[0], "trained"
+    torch.manual_seed(0 if stage == "initial" else 1)
+    return build_model(stage=stage, **kw).eval(), "random init"
+
+
+def case_two_stage(args) -> list[dict]:
+    """Both CPHC stages + merge vs one HorizonNet-style (ResNet-50 + HCM) forward, 512x1024."""
+    from u2rle.merge import MergePolicy
+    from u2rle.runtime import autocast_context
+
+    w, h = 1024, 512
+    kw = {"backbone": "resnet50", "compression": "cphc"}
+    init, source = _load_or_build("initial", args.checkpoint_dir, **kw)
+    ref, _ = _load_or_build("refine", args.checkpoint_dir, **kw)
+    torch.manual_seed(2)
+    hcm = build_model(stage="initial", backbone="resnet50", compression="hcm").eval()
+    policy = MergePolicy()
+    img, image_source = _panorama(w)
+    x = img[None]
+    cpu = torch.device("cpu")
+
+    def prep(channels_last):
+        y = x.float() / 255.0
+        return y.contiguous(memory_format=torch.channels_last) if channels_last else y
+
+    import copy
+
+    layouts = {False: (init, ref, hcm)}
+    layouts[True] = tuple(copy.deepcopy(m).to(memory_format=torch.channels_last) for m in layouts[False])
+
+    def two_stage(precision, channels_last):
+        m_init, m_ref, _ = layouts[channels_last]
+
+        def run():
+            y = prep(channels_last)
+            with torch.no_grad(), autocast_context(cpu, precision):
+                a = m_init(y)
+                b = m_ref(y)
+            fl, mask = policy.apply(a["floor"].float().numpy(), b["floor"].float().numpy(),
+                                    a["sigma"].float().numpy(), 1.6)
+            return fl
+        return run
+
+    def single(which, precision, channels_last):
+        model = layouts[channels_last][which]
+
+        def run():
+            with torch.no_grad(), autocast_context(cpu, precision):
+                return model(prep(channels_last))["floor"].float().numpy()
+        return run
+
+    cases = {
+        "hcm_fp32": single(2, "fp32", False),
+        "hcm_fp32_cl": single(2, "fp32", True),
+        "two_stage_fp32": two_stage("fp32", False),
+        "two_stage_fp32_cl": two_stage("fp32", True),
+        "two_stage_bf16_cl": two_stage("bf16", True),
+        "hcm_bf16_cl": single(2, "bf16", True),
+        "one_stage_cphc_fp32": single(0, "fp32", False),
+    }
+    for fn in cases.values():  # warm-up
+        fn()
+    times = {k: [] for k in cases}
+    for _ in range(args.repeats):  # interleaved: every case sees the same machine state
+        for k, fn in cases.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    med = {k: median(v) for k, v in times.items()}
+    # how far bf16 predictions move from fp32 (floor boundary, pixels at H = 512)
+    fp32 = two_stage("fp32", False)()
+    bf16 = two_stage("bf16", True)()
+    diff_px = np.abs(bf16 - fp32) * h / np.pi
+    cfg = {"input": f"{h}x{w}", "batch": 1, "stages": "resnet50+cphc x2 + merge", "baseline": "resnet50+hcm",
+           "weights": source, "image": image_source}
+    rss = peak_rss_gb()
+    recs = [record(f"latency_s/{k}", v, "s", {**cfg, "case": k}, runs=times[k], peak_rss_gb=rss)
+            for k, v in med.items()]
+    # each side in its faster fp32 memory layout (NCHW or channels_last): what a user would deploy
+    best_two = min(med["two_stage_fp32"], med["two_stage_fp32_cl"])
+    best_hcm = min(med["hcm_fp32"], med["hcm_fp32_cl"])
+    recs += [
+        record("two_stage_vs_hcm_forward_ratio", best_two / best_hcm, "ratio",
+               {**cfg, "numerator": "two_stage fp32, faster layout", "denominator": "hcm fp32, faster layout",
+                "target": "<= 1.5"}),
+        record("two_stage_vs_hcm_forward_ratio_nchw", med["two_stage_fp32"] / med["hcm_fp32"], "ratio",
+               {**cfg, "numerator": "two_stage_fp32 (NCHW)", "denominator": "hcm_fp32 (NCHW)"}),
+        record("two_stage_vs_hcm_forward_ratio_channels_last", med["two_stage_fp32_cl"] / med["hcm_fp32_cl"],
+               "ratio", {**cfg, "numerator": "two_stage_fp32 (channels_last)",
+                         "denominator": "hcm_fp32 (channels_last)"}),
+        record("two_stage_bf16_vs_hcm_fp32_ratio", med["two_stage_bf16_cl"] / med["hcm_fp32"], "ratio",
+               {**cfg, "numerator": "two_stage_bf16 (channels_last)", "denominator": "hcm_fp32", "target": "< 0.5"}),
+        record("hcm_bf16_speedup", med["hcm_fp32"] / med["hcm_bf16_cl"], "x",
+               {**cfg, "what": "resnet50+hcm fp32 / bf16+channels_last"}),
+        record("bf16_floor_diff_px_median", float(np.median(diff_px)), "px",
+               {**cfg, "what": "median |floor_bf16 - floor_fp32| (merged two-stage), pixels at H=512",
+                "max_px": float(diff_px.max()), "p95_px": float(np.percentile(diff_px, 95))}),
+    ]
+    return recs
+
+
+def _panorama(width: int) -> torch.Tensor:
+    """A real ZInD panorama when U2RLE_ZIND_SAMPLE is set, else a synthetic room: ((3, H, W) uint8, name)."""
+    import os
+
+    from u2rle.data import open_dataset
+
+    root = os.environ.get("U2RLE_ZIND_SAMPLE")
+    if root and Path(root).is_dir():
+        s, source = open_dataset("zind", root)[0], "zind"
+    else:
+        s, source = open_dataset("synthetic", n=1, seed=0)[0], "synthetic"
+    return torch.from_numpy(np.ascontiguousarray(s.load_image(width).transpose(2, 0, 1))), f"{source}:{s.name}"
+
+
+def case_train_memory(args) -> list[dict]:
+    """Peak RSS of training steps (forward, backward, Adam) at batch 2, 512x1024, ResNet-50."""
+    w, h = 1024, 512
+    model = build_model(stage="initial", backbone="resnet50", compression=args.compression)
+    opt = torch.optim.Adam(model.parameters(), 1e-4)
+    x = torch.rand(2, 3, h, w)
+    tgt = _targets(2, w)
+
+    def step():
+        model.train()
+        opt.zero_grad(set_to_none=True)
+        loss, _ = initial_loss(model(x), tgt)
+        loss.backward()
+        opt.step()
+
+    t = timed(step, args.repeats)
+    name = "train_peak_rss_gb" if args.compression == "cphc" else f"train_peak_rss_gb/{args.compression}"
+    cfg = {"backbone": "resnet50", "compression": args.compression, "input": f"{h}x{w}", "batch": 2,
+           "optimizer": "adam", "precision": "fp32", "target": "<= 4.3 GB" if args.compression == "cphc" else None}
+    return [record(name, peak_rss_gb(), "GB", cfg, step_s=median(t), runs=t)]
+
+
+def case_loader(args) -> list[dict]:
+    """Training data loader rate vs the training step's consumption rate (synthetic data)."""
+    import time
+
+    from torch.utils.data import DataLoader
+
+    from u2rle.data import open_dataset
+    from u2rle.data.augment import AugmentConfig
+    from u2rle.data.targets import LayoutTargets
+
+    recs = []
+    for label, width, backbone, batch in (("ablation", 256, "resnet18", 8), ("paper", 1024, "resnet50", 2)):
+        ds = LayoutTargets(open_dataset("synthetic", n=400, seed=123), width, AugmentConfig.for_stage("refine"))
+        loader = DataLoader(ds, batch_size=batch, shuffle=True, num_workers=args.workers,
+                            generator=torch.Generator().manual_seed(0))
+        it = iter(loader)
+        next(it)  # worker start-up
+        n_batches = 40 if width == 256 else 10
+        t0 = time.perf_counter()
+        for _ in range(n_batches):
+            next(it)
+        load_rate = n_batches * batch / (time.perf_counter() - t0)
+        del it, loader
+        model = build_model(stage="refine", backbone=backbone, compression="cphc")
+        opt = torch.optim.Adam(model.parameters(), 1e-4)
+        x = torch.rand(batch, 3, width // 2, width)
+        tgt = _targets(batch, width)
+        from u2rle.losses import refine_loss
+
+        def step(opt=opt, model=model, x=x, tgt=tgt):
+            opt.zero_grad(set_to_none=True)
+            loss, _ = refine_loss(model(x), tgt)
+            loss.backward()
+            opt.step()
+
+        step_s = median(timed(step, 3 if width == 256 else 2))
+        step_rate = batch / step_s
+        cfg = {"config": label, "input": f"{width // 2}x{width}", "backbone": backbone, "batch": batch,
+               "loader_workers": args.workers, "augmentation": "flip, roll, gamma, outward stretch U(1, 2.5)"}
+        recs += [
+            record(f"loader_samples_per_s/{label}", load_rate, "samples/s", cfg),
+            record(f"train_step_samples_per_s/{label}", step_rate, "samples/s", cfg),
+            record(f"loader_vs_step_ratio/{label}", load_rate / step_rate, "x",
+                   {**cfg, "meaning": "> 1: the loader outpaces training (not the bottleneck)"}),
+        ]
+    return recs
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("case", choices=["speed", "two_stage", "train_memory", "loader"])
+    ap.add_argument("--backbone", default="resnet50", choices=["resnet18", "resnet34", "resnet50"])
+    ap.add_argument("--compression", default="cphc", choices=["hcm", "cphc"])
+    ap.add_argument("--width", type=int, default=1024)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--checkpoint-dir", type=Path, help="initial.pt / refine.pt to time trained weights")
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args(argv)
+    recs = {"speed": case_speed, "two_stage": case_two_stage, "train_memory": case_train_memory,
+            "loader": case_loader}[args.case](args)
+    emit(recs, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,94 @@
+"""Pipeline cases: sweep overhead through Ray Tune + MLflow, and the stage cache's saving
+on the ablation grid (one process per case; ``run_all.py`` runs them).
+
+    python benchmarks/bench_sweep.py overhead [--trials 4]
+    python benchmarks/bench_sweep.py cache_saving [--seeds 0,1]
+
+Overhead per trial = (sweep wall time - the trials' own time) / K, with trials run one at a
+time so their own times add up; the trials are tiny (128x256, ResNet-18, 3 panoramas, one
+epoch) and share their stages through the cache after the first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+from common import emit, record
+
+TINY = {
+    "data": "synthetic:n=3,seed=0,val_size=2,test_size=2",
+    "width": 128,
+    "model": {"backbone": "resnet18", "compression": "cphc", "rnn_hidden": 32, "rnn_layers": 1},
+    "optim": {"epochs": 1, "batch_size": 3},
+    "workers": 0,
+}
+
+
+def case_overhead(args) -> list[dict]:
+    from pipelines.sweep import run_sweep
+
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    with tempfile.TemporaryDirectory(prefix="u2rle-bench-") as tmp:
+        space = Path(tmp) / "overhead.yaml"
+        space.write_text(yaml.safe_dump({
+            "trial": {"shared": TINY, "overlays": 0},
+            "space": {"merge.u_threshold": {"grid": [round(0.05 * (i + 1), 3) for i in range(args.trials)]}},
+            "search": {"searcher": "grid", "num_samples": 1, "max_concurrent": 1},
+            "resources": {"cpu": 1}}))
+        t0 = time.perf_counter()
+        res = run_sweep(space, tracking_uri=f"sqlite:///{tmp}/mlflow.db", storage=Path(tmp) / "sweeps",
+                        num_cpus=2, evaluate_test=False)
+        wall = time.perf_counter() - t0
+        own = []
+        for f in (Path(tmp) / "sweeps" / res.name / "trials").glob("*/result.json"):
+            own.append(json.loads(f.read_text())["metrics"]["time/trial_s"])
+    k = len(own)
+    cfg = {"trials": k, "concurrency": 1, "tracking": "sqlite (driver-side MLflow)", "searcher": "grid",
+           "includes": "ray.init/shutdown, Tune scheduling, trial processes, MLflow parent+child runs, artifacts",
+           "sweep_wall_s": wall, "trials_own_s": sum(own)}
+    return [record("sweep_overhead_s_per_trial", (wall - sum(own)) / k, "s", cfg),
+            record("sweep_wall_s", wall, "s", cfg)]
+
+
+def case_cache_saving(args) -> list[dict]:
+    from pipelines.ablation import run_ablation
+
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    with tempfile.TemporaryDirectory(prefix="u2rle-bench-") as tmp:
+        space = Path(tmp) / "ablation-tiny.yaml"
+        src = yaml.safe_load((Path(__file__).resolve().parent.parent / "search_spaces" / "ablation.yaml").read_text())
+        src["trial"] = {"shared": TINY, "overlays": 0}
+        src["ablation"]["seeds"] = seeds
+        space.write_text(yaml.safe_dump(src))
+        t0 = time.perf_counter()
+        res = run_ablation(space, tracking_uri=f"sqlite:///{tmp}/mlflow.db", storage=Path(tmp) / "sweeps",
+                           num_cpus=2)
+        wall = time.perf_counter() - t0
+    slots = 2 * res.trials
+    cfg = {"variants": ["base", "hcm", "l1", "plain"], "seeds": seeds, "trials": res.trials, "stage_slots": slots,
+           "stage_trainings": res.stage_trainings, "wall_s": wall}
+    return [record("ablation_stage_trainings", res.stage_trainings, "trainings", cfg),
+            record("ablation_stage_cache_saving", 1 - res.stage_trainings / slots, "fraction", cfg)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("case", choices=["overhead", "cache_saving"])
+    ap.add_argument("--trials", type=int, default=4)
+    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args(argv)
+    emit({"overhead": case_overhead, "cache_saving": case_cache_saving}[args.case](args), args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

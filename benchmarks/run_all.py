@@ -1,0 +1,111 @@
+"""Run every benchmark case, one process per case, and write ``benchmarks/results.json``.
+
+    python benchmarks/run_all.py                 # everything (about 15-20 minutes on 2 cores)
+    python benchmarks/run_all.py --quick         # fewer repeats, 256x512 model cases only
+    python benchmarks/run_all.py --only two_stage,render
+
+``results.json`` is a list of records ``{"name", "value", "unit", "config", "env", ...}``;
+run it on a quiet machine (these are wall-clock medians). Cases that start Ray run in a
+private loopback-only network namespace when this runs as root with iproute2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import atexit
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+
+def _netns_prefix() -> list[str]:
+    if os.geteuid() != 0:
+        return []
+    name = f"u2rle-bench-{os.getpid()}"
+    try:
+        subprocess.run(["ip", "netns", "add", name], check=True, capture_output=True)
+        subprocess.run(["ip", "netns", "exec", name, "ip", "link", "set", "lo", "up"], check=True,
+                       capture_output=True)
+    except (OSError, subprocess.CalledProcessError):
+        return []
+    atexit.register(lambda: subprocess.run(["ip", "netns", "del", name], capture_output=True))
+    return ["ip", "netns", "exec", name]
+
+
+def cases(quick: bool) -> list[tuple[str, list[str], bool]]:
+    """(label, argv, needs_ray)."""
+    r = ["--repeats", "2" if quick else "3"]
+    out = []
+    widths = (512,) if quick else (512, 1024)
+    for width in widths:
+        for backbone in ("resnet18", "resnet50"):
+            for comp in ("hcm", "cphc"):
+                out.append((f"speed-{backbone}-{comp}-{width}",
+                            ["bench_models.py", "speed", "--backbone", backbone, "--compression", comp,
+                             "--width", str(width), *r], False))
+    out += [
+        ("two_stage", ["bench_models.py", "two_stage", "--repeats", "3" if quick else "5"], False),
+        ("train_memory", ["bench_models.py", "train_memory", "--compression", "cphc", "--repeats", "2"], False),
+        ("train_memory_hcm", ["bench_models.py", "train_memory", "--compression", "hcm", "--repeats", "2"], False),
+        ("loader", ["bench_models.py", "loader", "--workers", "1"], False),
+        ("render", ["bench_render.py", "--width", "1024", "--n", "20" if quick else "40"], False),
+        ("merge", ["bench_merge.py", "--repeats", "3" if quick else "5"], False),
+        ("sweep_overhead", ["bench_sweep.py", "overhead", "--trials", "4"], True),
+        ("cache_saving", ["bench_sweep.py", "cache_saving", "--seeds", "0,1"], True),
+    ]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--only", help="comma-separated case labels (prefix match)")
+    ap.add_argument("--out", type=Path, default=HERE / "results.json")
+    ap.add_argument("--merge-into", action="store_true", help="update the records of --out instead of replacing it")
+    args = ap.parse_args(argv)
+    selected = cases(args.quick)
+    if args.only:
+        wanted = args.only.split(",")
+        selected = [c for c in selected if any(c[0].startswith(w) for w in wanted)]
+    netns = _netns_prefix() if any(c[2] for c in selected) else []
+    records: list[dict] = []
+    failures = []
+    env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0", MLFLOW_DISABLE_TELEMETRY="true",
+               TQDM_DISABLE="1")
+    if not env.get("U2RLE_ZIND_SAMPLE") and (ROOT.parent / "shared" / "data" / "zind_sample").is_dir():
+        env["U2RLE_ZIND_SAMPLE"] = str(ROOT.parent / "shared" / "data" / "zind_sample")
+    for label, argv_, needs_ray in selected:
+        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
+            out_path = Path(tmp.name)
+        cmd = [*(netns if needs_ray else []), sys.executable, str(HERE / argv_[0]), *argv_[1:], "--out", str(out_path)]
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, cwd=HERE, env=env, capture_output=True, text=True)
+        dt = time.perf_counter() - t0
+        if proc.returncode != 0:
+            failures.append(label)
+            print(f"[{label}] FAILED in {dt:.0f}s:\n{proc.stderr[-3000:]}", file=sys.stderr)
+            continue
+        data = json.loads(out_path.read_text())
+        out_path.unlink(missing_ok=True)
+        recs = data if isinstance(data, list) else [data]
+        for rec in recs:
+            rec.setdefault("case", label)
+        records += recs
+        print(f"[{label}] {dt:.0f}s: " + ", ".join(f"{r['name']}={r['value']:.4g} {r['unit']}" for r in recs))
+    if args.merge_into and args.out.is_file():
+        old = [r for r in json.loads(args.out.read_text()) if r["name"] not in {x["name"] for x in records}]
+        records = old + records
+    args.out.write_text(json.dumps(records, indent=1, default=float) + "\n")
+    print(f"wrote {len(records)} records to {args.out}" + (f"; failed: {failures}" if failures else ""))
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,51 @@
+"""Print the headline numbers of ``benchmarks/results.json`` as a Markdown table.
+
+    python benchmarks/summarize.py [benchmarks/results.json]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+HEADLINES = [
+    ("forward_b1_s/resnet50-hcm-512x1024", "ResNet-50 + HCM (HorizonNet-style) forward, batch 1, 512×1024", "{:.2f} s"),
+    ("forward_b1_s/resnet50-cphc-512x1024", "ResNet-50 + CPHC forward, batch 1, 512×1024", "{:.2f} s"),
+    ("forward_backward_b2_s/resnet50-cphc-512x1024", "ResNet-50 + CPHC forward+backward, batch 2, 512×1024",
+     "{:.2f} s"),
+    ("two_stage_vs_hcm_forward_ratio", "two-stage inference (2 × CPHC + merge) / one HCM forward, fp32 (target ≤ 1.5)",
+     "{:.2f}×"),
+    ("two_stage_bf16_vs_hcm_fp32_ratio", "two-stage in bf16 + channels-last / one HCM forward in fp32 (target < 0.5)",
+     "{:.2f}×"),
+    ("bf16_floor_diff_px_median", "bf16 vs fp32 floor boundary, median difference at 512 px height", "{:.3f} px"),
+    ("train_peak_rss_gb", "training peak memory, ResNet-50 + CPHC, batch 2, 512×1024 (target ≤ 4.3 GB)", "{:.2f} GB"),
+    ("train_peak_rss_gb/hcm", "training peak memory, ResNet-50 + HCM, same setting", "{:.2f} GB"),
+    ("synthetic_render_panos_per_s", "synthetic panoramas rendered per second, 512×1024, one core (target 50)",
+     "{:.0f} /s"),
+    ("loader_vs_step_ratio/ablation", "data loader rate / training consumption rate (128×256, ResNet-18, batch 8)",
+     "{:.1f}×"),
+    ("merge_search_policies_per_s",
+     "merge policies scored per second, depth objective, 1000 panoramas (target ≥ 1000)", "{:,.0f} /s"),
+    ("merge_search_iou_policies_per_s", "merge policies scored per second, 2D IoU objective, 1000 panoramas",
+     "{:,.0f} /s"),
+    ("sweep_overhead_s_per_trial", "sweep overhead per trial (Ray Tune + MLflow, trials' own work removed)",
+     "{:.1f} s"),
+    ("ablation_stage_cache_saving", "stage trainings saved by the stage cache on the ablation grid", "{:.0%}"),
+]
+
+
+def main(argv: list[str]) -> int:
+    path = Path(argv[1]) if len(argv) > 1 else Path(__file__).resolve().parent / "results.json"
+    recs = {r["name"]: r for r in json.loads(path.read_text())}
+    env = next(iter(recs.values()))["env"]
+    print(f"| measure ({env['cpu']}, {env['cores']} cores, torch {env['torch']}) | value |")
+    print("|---|---:|")
+    for name, label, fmt in HEADLINES:
+        if name in recs:
+            print(f"| {label} | {fmt.format(recs[name]['value'])} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))
