@@ -1,6 +1,7 @@
 """Print the headline numbers of ``benchmarks/results.json`` as a Markdown table.
 
     python benchmarks/summarize.py [benchmarks/results.json]
+    python benchmarks/summarize.py --readme     # also rewrite the table in README.md
 """
 
 from __future__ import annotations
@@ -35,15 +36,27 @@ HEADLINES = [
 ]
 
 
-def main(argv: list[str]) -> int:
-    path = Path(argv[1]) if len(argv) > 1 else Path(__file__).resolve().parent / "results.json"
+def table(path: Path) -> str:
     recs = {r["name"]: r for r in json.loads(path.read_text())}
     env = next(iter(recs.values()))["env"]
-    print(f"| measure ({env['cpu']}, {env['cores']} cores, torch {env['torch']}) | value |")
-    print("|---|---:|")
+    lines = [f"| measure ({env['cpu']}, {env['cores']} cores, torch {env['torch']}) | value |", "|---|---:|"]
     for name, label, fmt in HEADLINES:
         if name in recs:
-            print(f"| {label} | {fmt.format(recs[name]['value'])} |")
+            lines.append(f"| {label} | {fmt.format(recs[name]['value'])} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    args = [a for a in argv[1:] if a != "--readme"]
+    here = Path(__file__).resolve().parent
+    text = table(Path(args[0]) if args else here / "results.json")
+    print(text)
+    if "--readme" in argv:
+        readme = here.parent / "README.md"
+        s = readme.read_text()
+        start = s.index("\n", s.index("<!-- benchmarks:start")) + 1
+        end = s.index("<!-- benchmarks:end -->")
+        readme.write_text(s[:start] + text + "\n" + s[end:])
     return 0
 
 

@@ -6,9 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from u2rle.config import ConfigError
-
 from pipelines.space import PAPER_DEFAULTS, load_space
+from u2rle.config import ConfigError
 
 SPACES = Path(__file__).resolve().parent.parent / "search_spaces"
 
