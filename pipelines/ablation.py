@@ -24,12 +24,11 @@ from typing import Any
 
 import numpy as np
 
+from pipelines.space import load_space
+from pipelines.tracking import Tracker, default_tracking_uri
 from u2rle.metrics import N_DEPTH_BINS, depth_err_key
 from u2rle.plots import plot_depth_error
 from u2rle.tables import load_paper_tables, paper_table
-
-from pipelines.space import load_space
-from pipelines.tracking import Tracker, default_tracking_uri
 
 __all__ = ["AblationResult", "run_ablation", "TABLES", "aggregate"]
 
@@ -114,14 +113,15 @@ def run_ablation(space_path: str | Path, seeds: list[int] | None = None, trackin
         raise ValueError(f"{space_path}: ablation.variants lacks {missing} (the paper's tables need "
                          f"{sorted(needed)})")
     seeds = list(seeds or ab.get("seeds") or [0])
-    for v, ov in variants.items():  # fail early on a bad variant
+    for ov in variants.values():  # fail early on a bad variant
         space.trial_config({}, [*overrides, *(f"{k}={json.dumps(x)}" for k, x in ov.items())])
     storage = Path(storage).expanduser().resolve()
     tracking_uri = tracking_uri or default_tracking_uri(storage)
     param_space = {"_variant": tune.grid_search(list(variants)), "_seed": tune.grid_search(seeds)}
     sweep = run_sweep(space_path, tracking_uri=tracking_uri, storage=storage, experiment=experiment, name=name,
                       address=address, overrides=[*overrides, "test=true"], num_cpus=num_cpus, evaluate_test=False,
-                      role="ablation", param_space=param_space, variants=variants)
+                      role="ablation", param_space=param_space, variants=variants,
+                      num_samples=1)  # the grid is the whole experiment: each (variant, seed) once
     sweep_dir = storage / sweep.name
     runs = _collect(sweep_dir)
     paper = load_paper_tables()

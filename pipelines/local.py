@@ -6,7 +6,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-
 from pipelines.space import load_space
 from pipelines.tracking import Tracker, default_tracking_uri, flatten_params
 from pipelines.trial import TrialResult, run_trial

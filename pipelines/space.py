@@ -38,9 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from u2rle.config import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
-
 from pipelines.trial import TrialConfig
+from u2rle.config import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
 
 __all__ = ["Distribution", "SearchSettings", "SearchSpace", "load_space", "PAPER_DEFAULTS"]
 

@@ -80,6 +80,11 @@ def stage_key(cfg: TrainConfig) -> tuple[str, dict[str, Any]]:
         "data": data_fingerprint(cfg.data),
         "val_data": data_fingerprint(cfg.val_data) if cfg.val_data else None,
     }
+    for field in ("init_checkpoint", "backbone_weights"):  # starting weights count by content
+        if getattr(cfg, field):
+            from u2rle.evaluate import file_digest
+
+            identity[f"{field}_sha256"] = file_digest(getattr(cfg, field))
     key = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
     return f"{cfg.stage}-{key}", identity
 

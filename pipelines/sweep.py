@@ -29,7 +29,6 @@ from typing import Any
 
 from ray.tune import Callback
 
-
 from pipelines.space import SearchSpace, describe, load_space
 from pipelines.tracking import Tracker, default_tracking_uri, flatten_params, is_remote_uri
 
@@ -245,7 +244,7 @@ def check_cluster_reach(storage: Path, tracking_uri: str) -> list[str]:
             refs.append(look.options(scheduling_strategy=strategy).remote(
                 str(probe), str(Path(sqlite_path).parent) if sqlite_path else None,
                 tracking_uri if is_remote_uri(tracking_uri) else None))
-        for n, res in zip(nodes, ray.get(refs, timeout=120)):
+        for n, res in zip(nodes, ray.get(refs, timeout=120), strict=True):
             where = f"node {n['NodeID'][:8]} ({n.get('NodeManagerAddress')})"
             if not res["storage"]:
                 problems.append(f"{where} cannot see the storage path {storage}: use a shared file system "

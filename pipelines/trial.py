@@ -33,14 +33,13 @@ from typing import Any
 
 import numpy as np
 
+from pipelines.stage_cache import StageCache
 from u2rle.config import ConfigError, _merge, from_dict, save_config, to_dict
 from u2rle.evaluate import cached_predictions, write_report
 from u2rle.merge import MergePolicy, search_policy
 from u2rle.metrics import evaluate_predictions
 from u2rle.plots import plot_policy_heatmap
 from u2rle.train import TrainConfig
-
-from pipelines.stage_cache import StageCache
 
 __all__ = ["MergeSection", "TrialConfig", "TrialResult", "run_trial", "evaluate_trial", "InjectedFailure"]
 

@@ -121,3 +121,19 @@ def test_cli_reports_config_errors(tmp_path, capsys):
     rc = main(["train", "--data", "synthetic:n=2", "--width", "100", "--out", str(tmp_path)])
     assert rc == 2
     assert "width must be a multiple of 32" in capsys.readouterr().err
+
+
+def test_fine_tune_starts_from_a_checkpoint(tmp_path):
+    base = tiny_train_config("synthetic:n=3,seed=1,val_size=2", width=128)
+    first = train(base, tmp_path / "a", progress=False)
+    zero_epochs = dataclasses.replace(base, init_checkpoint=str(first.best_checkpoint), data="synthetic:n=3,seed=9",
+                                      optim=dataclasses.replace(base.optim, lr=1e-12))
+    tuned = train(zero_epochs, tmp_path / "b", progress=False)
+    a, b = _weights(first.best_checkpoint), _weights(tuned.best_checkpoint)
+    # with a vanishing learning rate the fine-tuned weights stay at the checkpoint's
+    moved = [k for k in a
+             if a[k].is_floating_point() and "running" not in k and not torch.allclose(a[k], b[k], atol=1e-6)]
+    assert not moved, moved[:5]
+    other = dataclasses.replace(zero_epochs, model=dataclasses.replace(zero_epochs.model, rnn_hidden=16))
+    with pytest.raises(ValueError, match="architecture differs.*rnn_hidden"):
+        train(other, tmp_path / "c", progress=False)

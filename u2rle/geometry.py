@@ -235,9 +235,8 @@ def _intersect(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarray, e
     proper = (d1 * d2 < -eps) & (d3 * d4 < -eps)
 
     def on_seg(a, b, c, d):  # c lies on segment ab, given d = cross == 0
-        return (np.abs(d) <= eps) & (np.minimum(a[..., 0], b[..., 0]) - eps <= c[..., 0]) & (
-            c[..., 0] <= np.maximum(a[..., 0], b[..., 0]) + eps
-        ) & (np.minimum(a[..., 1], b[..., 1]) - eps <= c[..., 1]) & (c[..., 1] <= np.maximum(a[..., 1], b[..., 1]) + eps)
+        lo, hi = np.minimum(a, b) - eps, np.maximum(a, b) + eps
+        return (np.abs(d) <= eps) & np.all((lo <= c) & (c <= hi), axis=-1)
 
     p1b = np.broadcast_to(p1, q1.shape)
     p2b = np.broadcast_to(p2, q1.shape)

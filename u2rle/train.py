@@ -142,6 +142,9 @@ class TrainConfig:
     ``data`` / ``val_data`` are data specs (``synthetic:n=2000,seed=0``, ``zind:PATH``,
     ``horizonnet:PATH``); the train split is opened with ``split=train`` and, when
     ``val_data`` is empty, validation uses the same spec with ``split=val``.
+    ``backbone_weights``: a local torchvision ImageNet ResNet state dict for the encoder.
+    ``init_checkpoint``: a u2rle checkpoint of the same stage and architecture to start
+    from (fine-tuning, e.g. synthetic -> ZInD); the optimiser starts fresh.
     """
 
     stage: str = "initial"
@@ -161,6 +164,7 @@ class TrainConfig:
     max_val_samples: int | None = None
     select_metric: str = "depth_err_mean"
     backbone_weights: str | None = None
+    init_checkpoint: str | None = None
     log_every: int = 10
 
     def __post_init__(self) -> None:
@@ -279,6 +283,19 @@ def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu") 
     return model.to(device).eval(), ckpt
 
 
+def _init_from(model: torch.nn.Module, cfg: TrainConfig) -> None:
+    """Load a same-architecture checkpoint's weights into ``model`` (fine-tuning)."""
+    path = cfg.init_checkpoint
+    ckpt = load_checkpoint(path)
+    theirs = from_dict(ModelConfig, ckpt["model_config"], f"{path}: model_config")
+    if theirs != cfg.model:
+        diff = {k: (v, getattr(cfg.model, k)) for k, v in to_dict(theirs).items() if getattr(cfg.model, k) != v}
+        raise ValueError(f"{path}: init_checkpoint architecture differs from this run's model: "
+                         f"{{field: (checkpoint, run)}} = {diff}")
+    model.load_state_dict(ckpt["state_dict"])
+    log.info("initialised from %s", path)
+
+
 def _jsonable(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
@@ -382,6 +399,8 @@ def train(
     model = build_model(cfg.model)
     if cfg.backbone_weights:
         load_backbone_weights(model, cfg.backbone_weights)
+    if cfg.init_checkpoint:
+        _init_from(model, cfg)
     model.to(device)
     if cfg.channels_last:
         model.to(memory_format=torch.channels_last)
@@ -397,7 +416,8 @@ def train(
         saved, mine = dict(ckpt["config"]), cfg.identity()
         # a resumed run may be extended to more epochs; everything else must match
         saved["optim"] = {**saved.get("optim", {}), "epochs": cfg.optim.epochs}
-        diff = sorted(k for k in mine if json.dumps(saved.get(k), sort_keys=True) != json.dumps(mine[k], sort_keys=True))
+        diff = sorted(k for k in mine
+                      if json.dumps(saved.get(k), sort_keys=True) != json.dumps(mine[k], sort_keys=True))
         if diff:
             raise ValueError(f"{last_path}: cannot resume, the config differs in {diff}")
         model.load_state_dict(ckpt["state_dict"])

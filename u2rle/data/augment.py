@@ -136,7 +136,8 @@ class AugmentConfig:
             raise ValueError(f"stretch must be 'both', 'outward' or 'none', got {self.stretch!r}")
         if not (0 < self.stretch_min <= self.stretch_max):
             raise ValueError(
-                f"stretch range must satisfy 0 < stretch_min <= stretch_max, got [{self.stretch_min}, {self.stretch_max}]"
+                "stretch range must satisfy 0 < stretch_min <= stretch_max, "
+                f"got [{self.stretch_min}, {self.stretch_max}]"
             )
         if self.gamma_max < 1:
             raise ValueError(f"gamma_max must be >= 1, got {self.gamma_max}")

@@ -170,7 +170,8 @@ def open_horizonnet(root: str | Path, split: str | None = None, camera_height: f
             except ValueError as exc:
                 reason = str(exc)
                 log.warning("HorizonNet: skip %s: %s", label, reason)
-                skipped.append((str(label), reason if reason.startswith(("missing", "not 2:1")) else f"bad label: {reason}"))
+                kind = reason if reason.startswith(("missing", "not 2:1")) else f"bad label: {reason}"
+                skipped.append((str(label), kind))
                 continue
             samples.append(LayoutSample(image_path=image, camera_height_m=camera_height, ceiling_height_m=ceiling,
                                         polygon_m=polygon, name=stem,

@@ -86,7 +86,7 @@ def _find_partition(root: Path, partition: str | Path | None) -> dict[str, str] 
 def _room_split(keys: list[str], fractions: tuple[float, float, float], seed: int) -> dict[str, str]:
     """Deterministic split of complete rooms: a seeded hash order, then split by counts."""
     if len(fractions) != 3 or min(fractions) < 0 or sum(fractions) <= 0:
-        raise ValueError(f"room_split must be three non-negative fractions, got {fractions}")
+        raise ValueError(f"val_fraction and test_fraction must be >= 0 and sum to at most 1, got {fractions[1:]}")
     total = float(sum(fractions))
     order = sorted(keys, key=lambda k: hashlib.sha256(f"{seed}:{k}".encode()).hexdigest())
     n = len(order)
@@ -107,7 +107,8 @@ def open_zind(
     selection: str = "primary",
     require_flat_ceiling: bool = True,
     partition: str | Path | None = None,
-    room_split: tuple[float, float, float] = (0.6, 0.2, 0.2),
+    val_fraction: float = 0.2,
+    test_fraction: float = 0.2,
     split_seed: int = 0,
     check_images: bool = True,
 ) -> SampleList:
@@ -124,8 +125,9 @@ def open_zind(
             the ceiling boundary target assumes one ceiling height).
         partition: path to ``zind_partition.json``; default: look in ``root`` and its
             parent; ``False`` to ignore it.
-        room_split: train/val/test fractions for the by-room split.
-        split_seed: seed of the by-room split.
+        val_fraction, test_fraction: shares of complete rooms in the validation and test
+            splits of the by-room split (the rest is training).
+        split_seed: seed of the by-room split (a seeded hash order of the room ids).
         check_images: skip panos whose image file is missing.
     """
     root = Path(root)
@@ -157,7 +159,8 @@ def open_zind(
                                         pano, floor_id))
         room_assign = None
         if split is not None and by_home is None:
-            room_assign = _room_split(sorted({e[0] for e in entries}), tuple(room_split), split_seed)
+            fractions = (1.0 - val_fraction - test_fraction, val_fraction, test_fraction)
+            room_assign = _room_split(sorted({e[0] for e in entries}), fractions, split_seed)
 
         for room_key, pano_key, pano, floor_id in entries:
             ident = f"{home}/{pano_key}"
