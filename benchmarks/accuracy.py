@@ -65,6 +65,16 @@ def _trial_dirs(sweep_dir: Path) -> dict[tuple[str, int], Path]:
     return out
 
 
+NOTES_START, NOTES_END = "<!-- notes:start", "<!-- notes:end -->"
+NOTES_PLACEHOLDER = (f"{NOTES_START} (hand-written; kept when this page is regenerated) -->\n"
+                     f"## Reading the numbers\n\n(to be written after reading the tables)\n{NOTES_END}")
+
+
+def _demote(md: str) -> str:
+    """Push Markdown headings one level down (the ablation report nests under a section)."""
+    return "\n".join("#" + line if line.startswith("#") else line for line in md.splitlines())
+
+
 def _rows_table(rows: dict[str, dict[str, Any]], paper_key: str | None = None) -> str:
     paper = load_paper_tables()
     return paper_table(rows, (paper or {}).get(paper_key) if paper_key else None)
@@ -166,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
         "Depth bins: bin k holds ground-truth depths k-1 <= d < k m, bin 10 holds d >= 9 m. Errors in metres; "
         "2D IoU in %. Rows marked *(paper)* are the paper's ZInD numbers (ResNet-50, 512x1024, 20k panoramas, "
         "60 epochs on 4 V100s), printed for scale: our runs are far smaller, see the last section.", "",
-        ablation_md.replace("# Ablations", "## Synthetic benchmark: the paper's ablations", 1), "",
+        "## Synthetic benchmark: the paper's ablations", "",
+        _demote(ablation_md.split("\n", 1)[1]), "",
         "![ablations](figures/ablation_synthetic.png)", "",
         *lines_zind,
         "## How the pipeline scales", "",
@@ -175,6 +186,12 @@ def main(argv: list[str] | None = None) -> int:
         "with ResNet-18; the debug sweep runs about 4 trials a minute; the sweep machinery adds the "
         "`sweep_overhead_s_per_trial` of `benchmarks/results.json` per trial.", "",
     ]
+    notes = NOTES_PLACEHOLDER
+    if args.out.is_file() and NOTES_START in args.out.read_text():  # keep the hand-written reading
+        old = args.out.read_text()
+        notes = old[old.index(NOTES_START):old.index(NOTES_END) + len(NOTES_END)]
+    at = text.index("## Synthetic benchmark: the paper's ablations")
+    text[at:at] = [notes, ""]
     args.out.write_text("\n".join(text) + SCALING_ON_PAPER)
     print(f"wrote {args.out}")
     return 0
