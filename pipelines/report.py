@@ -306,10 +306,13 @@ def _make_axis(name: str, raw: list[Any], n_ticks: int = 5) -> _Axis:
             return _Axis(name, vals, np.where(np.isfinite(vals), 0.5, np.nan), [(0.5, f"{lo:.4g}")], log_axis)
         tlo, thi = fwd(lo), fwd(hi)
         norm = (fwd(vals) - tlo) / (thi - tlo)
+        # enough significant digits that neighbouring tick labels differ
+        span = abs(hi - lo) / max(abs(hi), abs(lo), 1e-300)
+        digits = max(3, int(math.ceil(-math.log10(span))) + 2) if span > 0 else 3
         ticks = []
         for t in np.linspace(0.0, 1.0, n_ticks):
             real = tlo + t * (thi - tlo)
-            ticks.append((float(t), f"{10 ** real if log_axis else real:.3g}"))
+            ticks.append((float(t), f"{10 ** real if log_axis else real:.{digits}g}"))
         return _Axis(name, vals, norm, ticks, log_axis)
     # categorical: numbers first in numeric order, then strings alphabetically
     cats = sorted({str(p) if not isinstance(p, float) else p for p in present},

@@ -4,10 +4,10 @@ description: >
   merge search, MLflow); the numbers mean little.
 trial:
   shared:
-    data: "synthetic:n=24,seed=0,val_size=8,test_size=8"
+    data: "synthetic:n=48,seed=0,val_size=12,test_size=12"
     width: 128
     model: {backbone: resnet18, compression: cphc, rnn_hidden: 64, rnn_layers: 1}
-    optim: {epochs: 1, batch_size: 8, lr: 0.0003}
+    optim: {epochs: 2, batch_size: 8, lr: 0.0005}
     workers: 0
   overlays: 2
 space:
