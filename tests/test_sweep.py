@@ -231,3 +231,24 @@ def test_summary_json_written(tmp_path):
     assert data["n_trials"] == 2 and data["n_errored"] == 0 and data["best_policy"]
     _, runs = _runs(uri, "debug")
     assert {r.data.tags["u2rle.role"] for r in runs} == {"sweep", "trial"}
+
+
+def test_asha_stopped_trials_end_finished_and_tagged(tmp_path):
+    from pipelines.sweep import run_sweep
+
+    # one good learning rate first, then hopeless ones: ASHA stops some of those at its first rung
+    space = _space(tmp_path, "asha", {"shared.optim.lr": {"grid": [3e-3, 1e-7, 2e-7, 3e-7]}},
+                   {"searcher": "grid", "num_samples": 1, "max_concurrent": 1,
+                    "scheduler": {"type": "asha", "grace_period": 1, "reduction_factor": 2, "max_t": 5}})
+    space.write_text(space.read_text().replace("epochs: 1", "epochs: 2"))
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    res = run_sweep(space, tracking_uri=uri, storage=tmp_path / "sweeps", num_cpus=2, evaluate_test=False)
+    _, runs = _runs(uri, "asha")
+    children = [r for r in runs if r.data.tags.get("u2rle.role") == "trial"]
+    assert len(children) == 4 and all(r.info.status == "FINISHED" for r in children)  # none left RUNNING
+    stopped = [r for r in children if r.data.tags.get("u2rle.stopped_early") == "true"]
+    assert stopped, "ASHA stopped no trial"
+    assert all("val/depth_err_mean" not in r.data.metrics for r in stopped)
+    assert all(float(r.data.params["sampled.shared.optim.lr"]) < 1e-6 for r in stopped)
+    best = next(r for r in children if r.data.tags["u2rle.trial_id"] == res.best_trial_id)
+    assert "u2rle.stopped_early" not in best.data.tags  # selection uses finished merges only
