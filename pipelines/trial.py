@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from pipelines.stage_cache import StageCache
-from u2rle.config import ConfigError, _merge, from_dict, save_config, to_dict
+from u2rle.config import ConfigError, _merge, from_dict, load_yaml, save_config, to_dict
 from u2rle.evaluate import cached_predictions, write_report
 from u2rle.merge import MergePolicy, search_policy
 from u2rle.metrics import evaluate_predictions
@@ -294,16 +294,10 @@ def evaluate_trial(result_dir: str | Path, split: str = "test") -> dict[str, dic
     """Score a finished trial's stages and chosen policy on another split (e.g. test)."""
     result_dir = Path(result_dir)
     res = json.loads((result_dir / "result.json").read_text())
-    cfg = from_dict(TrainConfig, _load_yaml(result_dir / "initial.yaml"), str(result_dir / "initial.yaml"))
+    cfg = from_dict(TrainConfig, load_yaml(result_dir / "initial.yaml"), str(result_dir / "initial.yaml"))
     spec = cfg.data
     cache = StageCache(Path(res["stages"]["initial"]).parent.parent.parent)
     pset = cached_predictions(res["stages"]["initial"], res["stages"]["refine"], spec, split,
                               cache.root / "predictions", width=cfg.width, batch_size=cfg.optim.batch_size,
                               device=cfg.device, precision=cfg.precision, channels_last=cfg.channels_last)
     return evaluate_predictions(pset, MergePolicy.from_dict(res["policy"]))
-
-
-def _load_yaml(path: Path) -> dict:
-    from u2rle.config import load_yaml
-
-    return load_yaml(path)

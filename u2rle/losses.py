@@ -73,6 +73,12 @@ def _l1(pred: Mapping[str, torch.Tensor], target: Mapping[str, torch.Tensor], ke
     return _reduce((p - t).abs(), valid)
 
 
+def _l1_terms(pred: Mapping[str, torch.Tensor], target: Mapping[str, torch.Tensor], valid: torch.Tensor
+              ) -> dict[str, torch.Tensor]:
+    """The L1 terms both stages share: ceiling boundary, depth and corner."""
+    return {key: _l1(pred, target, key, valid) for key in ("ceil", "depth", "corner")}
+
+
 def gaussian_nll(mu: torch.Tensor, sigma: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Per-column ``log sigma + (y - mu)^2 / (2 sigma^2)`` (eq. 1 without log sqrt(2 pi)).
 
@@ -110,12 +116,7 @@ def initial_loss(
         floor = _reduce(gaussian_nll(mu, _get(pred, "sigma", "pred"), y), valid)
     else:
         floor = _l1(pred, target, "floor", valid)
-    parts = {
-        "floor": floor,
-        "ceil": _l1(pred, target, "ceil", valid),
-        "depth": _l1(pred, target, "depth", valid),
-        "corner": _l1(pred, target, "corner", valid),
-    }
+    parts = {"floor": floor, **_l1_terms(pred, target, valid)}
     total = parts["floor"] + parts["ceil"] + parts["depth"] + lam * parts["corner"]
     return total, {k: v.detach() for k, v in parts.items()}
 
@@ -148,11 +149,6 @@ def refine_loss(
         floor = _reduce((y_hat - y).abs() * d.clamp(min=0.0), valid)
     else:
         floor = _l1(pred, target, "floor", valid)
-    parts = {
-        "floor": floor,
-        "ceil": _l1(pred, target, "ceil", valid),
-        "depth": _l1(pred, target, "depth", valid),
-        "corner": _l1(pred, target, "corner", valid),
-    }
+    parts = {"floor": floor, **_l1_terms(pred, target, valid)}
     total = parts["floor"] + nu * parts["depth"] + lam * parts["corner"] + parts["ceil"]
     return total, {k: v.detach() for k, v in parts.items()}
