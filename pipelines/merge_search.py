@@ -25,7 +25,6 @@ from pathlib import Path
 from u2rle.merge import (
     DEFAULT_D_GRID,
     DEFAULT_U_GRID,
-    OBJECTIVES,
     SEARCH_MODES,
     MergePolicy,
     PolicyScorer,
@@ -33,6 +32,7 @@ from u2rle.merge import (
     search_policy,
 )
 from u2rle.metrics import MAX_DEPTH_M
+from u2rle.objectives import merge_objectives
 from u2rle.predictions import PredictionSet, synthetic_prediction_set
 
 __all__ = ["optuna_search_policy", "main"]
@@ -107,7 +107,7 @@ def optuna_search_policy(
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--predictions", type=Path, help="PredictionSet .npz (see u2rle.predictions)")
-    ap.add_argument("--objective", choices=sorted(OBJECTIVES), default="depth_err_mean")
+    ap.add_argument("--objective", choices=merge_objectives(), default="depth_err_mean")
     ap.add_argument("--method", choices=("grid", "optuna"), default="grid")
     ap.add_argument("--mode", choices=SEARCH_MODES, default="u2rle")
     ap.add_argument("--n-trials", type=int, default=100)

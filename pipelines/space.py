@@ -40,11 +40,17 @@ from typing import Any
 
 from pipelines.trial import TrialConfig
 from u2rle.config import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
+from u2rle.objectives import Objective
 
 __all__ = ["Distribution", "SearchSettings", "SearchSpace", "load_space", "PAPER_DEFAULTS"]
 
 TOP_LEVEL = ("description", "trial", "space", "search", "resources", "failure", "ablation")
 KINDS = ("uniform", "loguniform", "int", "choice", "grid")
+# keys a space may not sample, and why
+FIXED_KEYS = {
+    "merge.objective": "trials are only comparable on one objective; set it in trial.merge or with --set",
+    "shared.select_metric": "a stage's selection metric is part of the method, not a hyper-parameter",
+}
 
 # The paper's settings for keys a space may sample (dotted TrialConfig keys).
 PAPER_DEFAULTS: dict[str, Any] = {
@@ -129,8 +135,11 @@ class SchedulerSettings:
 
 @dataclass(frozen=True)
 class SearchSettings:
+    """How to search. ``mode`` is derived from ``merge.objective`` (its direction in
+    :mod:`u2rle.objectives`); a file may state it only where it agrees."""
+
     metric: str = "objective"
-    mode: str = "min"
+    mode: str | None = None
     num_samples: int = 4
     searcher: str = "optuna"
     seed: int = 0
@@ -139,8 +148,10 @@ class SearchSettings:
     scheduler: SchedulerSettings = field(default_factory=SchedulerSettings)
 
     def __post_init__(self) -> None:
-        if self.mode not in ("min", "max"):
-            raise ValueError(f"mode must be 'min' or 'max', got {self.mode!r}")
+        if self.mode not in (None, "min", "max"):
+            raise ValueError(f"mode must be 'min' or 'max' (or left out: it is derived), got {self.mode!r}")
+        if self.metric != "objective":
+            raise ValueError(f"metric must be 'objective' (the merged validation objective), got {self.metric!r}")
         if self.searcher not in ("optuna", "random", "grid"):
             raise ValueError(f"searcher must be optuna, random or grid, got {self.searcher!r}")
         if self.num_samples < 1 or self.max_concurrent < 1:
@@ -184,6 +195,20 @@ class SearchSpace:
             data = apply_overrides(data, overrides)
         where = f"{self.path}" + (" + overrides" if overrides else "")
         return from_dict(TrialConfig, data, where).validate(where)
+
+    def objective(self, overrides: list[str] = ()) -> Objective:
+        """The registered objective the sweep optimises (``merge.objective`` after overrides)."""
+        return self.trial_config({}, overrides).merge.objective_spec
+
+    def mode(self, overrides: list[str] = ()) -> str:
+        """``"min"`` or ``"max"``: derived from the objective; a contradicting ``search.mode`` is refused."""
+        obj = self.objective(overrides)
+        if self.search.mode is not None and self.search.mode != obj.mode:
+            where = f"{self.path}" + (" + overrides" if overrides else "")
+            raise ConfigError(f"{where}: search.mode: {self.search.mode!r} contradicts merge.objective "
+                              f"{obj.name!r} ({'higher' if obj.higher_is_better else 'lower'} is better, so "
+                              f"mode {obj.mode!r}); leave search.mode out, it is derived from the objective")
+        return obj.mode
 
     def starting_points(self) -> list[dict[str, Any]]:
         """``points_to_evaluate`` resolved: ``paper`` -> the paper's values of sampled keys."""
@@ -253,6 +278,9 @@ def load_space(path: str | Path) -> SearchSpace:
     if not isinstance(space_raw, dict):
         raise ConfigError(f"{path}: 'space' must be a mapping of dotted keys to distributions")
     params = [_parse_distribution(k, v, str(path)) for k, v in space_raw.items()]
+    for d in params:
+        if d.key in FIXED_KEYS:
+            raise ConfigError(f"{path}: space.{d.key}: cannot be searched ({FIXED_KEYS[d.key]})")
     space = SearchSpace(
         path=path,
         description=str(data.get("description", "")),
@@ -272,6 +300,7 @@ def load_space(path: str | Path) -> SearchSpace:
             raise ConfigError(f"{path}: space.{d.key}: {exc}") from exc
     for p in space.starting_points():
         space.trial_config(p)
+    space.mode()  # a search.mode that contradicts the objective is refused here
     if space.ablation is not None:
         _check_ablation(space)
     return space

@@ -43,7 +43,8 @@ log = logging.getLogger(__name__)
 
 # the modules whose source decides what a stage's training produces
 _TRAINING_SOURCES = ("u2rle/train.py", "u2rle/losses.py", "u2rle/model", "u2rle/data", "u2rle/geometry.py",
-                     "u2rle/inference.py", "u2rle/metrics.py", "u2rle/runtime.py")
+                     "u2rle/inference.py", "u2rle/metrics.py", "u2rle/runtime.py", "u2rle/selection.py",
+                     "u2rle/merge.py", "u2rle/objectives.py")
 
 
 def code_fingerprint() -> str:
@@ -72,14 +73,21 @@ def data_fingerprint(spec: str) -> str:
     return h.hexdigest()[:16]
 
 
-def stage_key(cfg: TrainConfig) -> tuple[str, dict[str, Any]]:
-    """The cache key of a stage configuration, and the identity it hashes."""
+def stage_key(cfg: TrainConfig, selection: dict[str, Any] | None = None) -> tuple[str, dict[str, Any]]:
+    """The cache key of a stage configuration, and the identity it hashes.
+
+    ``selection``: how ``best.pt`` is chosen when that depends on more than the config
+    (a refinement stage chosen on its merge with one initial stage: that stage's key and
+    the merge search settings); part of the identity.
+    """
     identity = {
         "train": cfg.identity(),
         "code": code_fingerprint(),
         "data": data_fingerprint(cfg.data),
         "val_data": data_fingerprint(cfg.val_data) if cfg.val_data else None,
     }
+    if selection is not None:
+        identity["selection"] = selection
     for field in ("init_checkpoint", "backbone_weights"):  # starting weights count by content
         if getattr(cfg, field):
             from u2rle.evaluate import file_digest
@@ -135,6 +143,7 @@ class StageCache:
         cfg: TrainConfig,
         report: Callable[[dict[str, Any], Path], None] | None = None,
         progress: bool = False,
+        selector: Any | None = None,
     ) -> StageEntry:
         """The trained stage for ``cfg``: from the cache, or trained now (resuming a
         killed training of the same configuration from its ``last.pt``).
@@ -142,7 +151,7 @@ class StageCache:
         ``report`` receives the stage's per-epoch records in both cases (replayed from
         ``metrics.json`` on a cache hit), so that trial progress looks the same either way.
         """
-        key, identity = stage_key(cfg)
+        key, identity = stage_key(cfg, selector.describe() if selector is not None else None)
         path = self.entry_dir(key)
         with self.lock(key) as waited:
             if self.is_done(key):
@@ -156,7 +165,8 @@ class StageCache:
             (path / "identity.json").write_text(json.dumps(identity, indent=2, sort_keys=True))
             resume = (path / "last.pt").is_file()
             log.info("stage %s: training into %s%s", cfg.stage, path, " (resuming)" if resume else "")
-            result: TrainResult = train(cfg, path, resume=resume, report=report, progress=progress, keep_last=False)
+            result: TrainResult = train(cfg, path, resume=resume, report=report, progress=progress, keep_last=False,
+                                        selector=selector)
             tmp = path / ".DONE.tmp"
             tmp.write_text(json.dumps({"best_epoch": result.best_epoch, "best_score": result.best_score,
                                        "config": to_dict(cfg)}, indent=2))

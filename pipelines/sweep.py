@@ -31,8 +31,9 @@ from ray.tune import Callback
 
 from pipelines.space import SearchSpace, describe, load_space
 from pipelines.tracking import Tracker, default_tracking_uri, flatten_params, is_remote_uri
+from u2rle.objectives import Objective
 
-__all__ = ["SweepResult", "ClusterUnreachable", "run_sweep", "check_cluster_reach", "tune_trial"]
+__all__ = ["SweepResult", "ClusterUnreachable", "run_sweep", "check_cluster_reach", "tune_trial", "choose_best"]
 
 log = logging.getLogger(__name__)
 
@@ -108,9 +109,21 @@ def tune_trial(params: dict[str, Any], base: dict[str, Any]) -> None:
     (workdir / "params.json").write_text(json.dumps(params, indent=2, default=str))
     if tune.get_checkpoint() is not None:
         log.info("trial %s restarts; finished stages come from the cache, a killed one resumes", trial_id)
-    from pipelines.trial import run_trial
+    run = _trial_function(base.get("trial_fn"))
+    run(cfg, workdir, cache_root=Path(base["sweep_dir"]) / "cache", report=_report_to_tune)
 
-    run_trial(cfg, workdir, cache_root=Path(base["sweep_dir"]) / "cache", report=_report_to_tune)
+
+def _trial_function(path: str | None):
+    """``pipelines.trial.run_trial``, or another function with its signature named as
+    ``"module:function"`` (a sweep's ``trial_fn``: e.g. stub trials with known objectives)."""
+    if not path:
+        from pipelines.trial import run_trial
+
+        return run_trial
+    import importlib
+
+    module, _, name = path.partition(":")
+    return getattr(importlib.import_module(module), name)
 
 
 # --------------------------------------------------------------------------------------
@@ -132,6 +145,7 @@ class MlflowDriverCallback(Callback):
         self.sweep_dir = Path(base["sweep_dir"])
         self.extra_tags = dict(extra_tags or {})
         self._runs: dict[str, str] = {}
+        self._refine_epochs: dict[str, int] = {}
         self._tracker: Tracker | None = None
 
     def __getstate__(self) -> dict:
@@ -168,7 +182,16 @@ class MlflowDriverCallback(Callback):
 
     def on_trial_result(self, iteration, trials, trial, result, **info):
         metrics = {k: v for k, v in result.items() if k not in RAY_BOOKKEEPING}
-        self.tracker.log_metrics(self._run_for(trial), metrics, step=int(result.get("training_iteration", 0)))
+        run_id = self._run_for(trial)
+        # ``objective`` is logged against its fidelity, the refinement epoch (the final
+        # value, of the chosen checkpoint and policy, at the last one), so the MLflow curve
+        # shows what the scheduler saw; everything else against Tune's iteration
+        objective = metrics.pop("objective", None)
+        self.tracker.log_metrics(run_id, metrics, step=int(result.get("training_iteration", 0)))
+        if "refine/epoch" in metrics:
+            self._refine_epochs[trial.trial_id] = int(metrics["refine/epoch"])
+        if objective is not None and (self._refine_epochs.get(trial.trial_id) is not None):
+            self.tracker.log_metrics(run_id, {"objective": objective}, step=self._refine_epochs[trial.trial_id])
 
     def _finish(self, trial, status: str, error: str | None = None) -> None:
         run_id = self._run_for(trial)
@@ -183,8 +206,8 @@ class MlflowDriverCallback(Callback):
             tags["u2rle.stopped_early"] = "true"  # e.g. by ASHA: the trial ended before its merge
         try:
             self.tracker.set_tags(run_id, tags)
-            files = [work / n for n in ("metrics.json", "table.md", "depth_error.png", "policy_search.json",
-                                        "policy_heatmap.png", "trial.json", "result.json")]
+            files = [work / n for n in ("metrics.json", "table.md", "depth_error.png", "merge_search.json",
+                                        "policy_search.json", "policy_heatmap.png", "trial.json", "result.json")]
             self.tracker.log_artifacts(run_id, files + sorted(work.glob("overlay_*.png")))
         except Exception as exc:  # noqa: BLE001 - artifacts must not keep a run RUNNING
             log.warning("trial %s: could not log artifacts: %s", trial.trial_id, exc)
@@ -277,7 +300,7 @@ def check_tracking_server(uri: str, timeout_s: float = 10.0) -> None:
 # --------------------------------------------------------------------------------------
 # The driver
 # --------------------------------------------------------------------------------------
-def _search_alg(space: SearchSpace, num_samples_override: int | None):
+def _search_alg(space: SearchSpace, mode: str):
     from ray.tune.search import BasicVariantGenerator, ConcurrencyLimiter
 
     s = space.search
@@ -287,7 +310,7 @@ def _search_alg(space: SearchSpace, num_samples_override: int | None):
         from ray.tune.search.optuna import OptunaSearch
 
         dists = {d.key: d.to_optuna() for d in space.params}
-        alg = OptunaSearch(space=dists, metric="objective", mode=s.mode, points_to_evaluate=points or None,
+        alg = OptunaSearch(space=dists, metric="objective", mode=mode, points_to_evaluate=points or None,
                            sampler=optuna.samplers.TPESampler(seed=s.seed))
         return ConcurrencyLimiter(alg, max_concurrent=s.max_concurrent), {}
     param_space = {d.key: d.to_tune() for d in space.params}
@@ -300,14 +323,22 @@ def _search_alg(space: SearchSpace, num_samples_override: int | None):
                                  max_concurrent=s.max_concurrent), param_space
 
 
+FIDELITY = "refine/epoch"  # the scheduler's time axis: refinement epochs (initial epochs decide nothing)
+
+
 def _scheduler(space: SearchSpace):
+    """ASHA on the merged validation ``objective`` against the refinement epoch.
+
+    Trials that reach ``max_t`` are not stopped for it (``stop_last_trials=False``): a
+    trial must finish its merge to be comparable; the rungs decide alone.
+    """
     sch = space.search.scheduler
     if sch.type == "none":
         return None
     from ray.tune.schedulers import ASHAScheduler
 
-    return ASHAScheduler(time_attr="training_iteration", grace_period=sch.grace_period,
-                         reduction_factor=sch.reduction_factor, max_t=sch.max_t or 10_000)
+    return ASHAScheduler(time_attr=FIDELITY, grace_period=sch.grace_period, reduction_factor=sch.reduction_factor,
+                         max_t=sch.max_t or 10_000, stop_last_trials=False)
 
 
 def _init_ray(address: str | None, num_cpus: int | None) -> bool:
@@ -340,6 +371,7 @@ def run_sweep(
     extra_tags: dict[str, str] | None = None,
     param_space: dict[str, Any] | None = None,
     variants: dict[str, dict[str, Any]] | None = None,
+    trial_fn: str | None = None,
 ) -> SweepResult:
     """Run (or resume) a sweep; see the module docstring and ``u2rle sweep --help``."""
     import ray
@@ -360,9 +392,12 @@ def run_sweep(
         saved = json.loads((sweep_dir / "u2rle_sweep.json").read_text())
         overrides = saved["overrides"]
         variants = saved.get("variants") or variants
+        trial_fn = saved.get("trial_fn", trial_fn)
         space_path = saved["space_path"]
         space = load_space(space_path)
     space.trial_config({}, overrides)  # fail before starting anything if the overrides are bad
+    objective = space.objective(overrides)
+    mode = space.mode(overrides)  # derived from the objective; a contradicting search.mode is refused
     os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "2")  # save the experiment often: resumable
 
     if is_remote_uri(tracking_uri):
@@ -377,15 +412,17 @@ def run_sweep(
         parent_tags = {"u2rle.role": role, "u2rle.sweep": name, "u2rle.space": str(space_path)}
         parent_id = tracker.start_run(name, parent_tags, reuse_tags={"u2rle.sweep": name, "u2rle.role": role})
         tracker.log_params(parent_id, {"space_file": str(space_path), "overrides": " ".join(overrides),
-                                       **flatten_params(describe(space))})
+                                       **flatten_params(describe(space)), "search.mode": mode,
+                                       "search.objective": objective.name})
         tracker.log_artifacts(parent_id, [space_path])
         sweep_dir.mkdir(parents=True, exist_ok=True)
         (sweep_dir / "u2rle_sweep.json").write_text(json.dumps(
             {"space_path": str(Path(space_path).resolve()), "overrides": overrides, "experiment": experiment,
-             "tracking_uri": tracking_uri, "parent_run_id": parent_id, "variants": variants or {}}, indent=2))
+             "tracking_uri": tracking_uri, "parent_run_id": parent_id, "variants": variants or {},
+             "trial_fn": trial_fn}, indent=2))
 
         base = {"space_path": str(Path(space_path).resolve()), "overrides": overrides, "sweep_dir": str(sweep_dir),
-                "log_level": logging.getLogger().level or None, "variants": variants or {}}
+                "log_level": logging.getLogger().level or None, "variants": variants or {}, "trial_fn": trial_fn}
         trainable = tune.with_resources(tune.with_parameters(tune_trial, base=base),
                                         {"cpu": space.resources.cpu, "gpu": space.resources.gpu})
         callback = MlflowDriverCallback(tracking_uri, experiment, parent_id, base, extra_tags)
@@ -399,11 +436,11 @@ def run_sweep(
 
                 search_alg = BasicVariantGenerator(max_concurrent=space.search.max_concurrent)
             else:
-                search_alg, param_space = _search_alg(space, num_samples)
+                search_alg, param_space = _search_alg(space, mode)
             tuner = tune.Tuner(
                 trainable,
                 param_space=param_space,
-                tune_config=tune.TuneConfig(metric="objective", mode=space.search.mode,
+                tune_config=tune.TuneConfig(metric="objective", mode=mode,
                                             num_samples=num_samples or space.search.num_samples,
                                             search_alg=search_alg, scheduler=_scheduler(space)),
                 run_config=tune.RunConfig(
@@ -417,22 +454,20 @@ def run_sweep(
         grid = tuner.fit()
 
         best_trial_id, best_metrics, best_policy = None, {}, None
-        candidates = []
-        for res in grid:
-            m = res.metrics or {}
-            if res.error is None and "val/depth_err_mean" in m and m.get("objective") is not None:
-                candidates.append(res)
-        if candidates:
-            sign = 1 if space.search.mode == "min" else -1
-            best = min(candidates, key=lambda r: sign * float(r.metrics["objective"]))
+        best = choose_best(grid, sweep_dir, objective)
+        if best is not None:
             best_trial_id = best.metrics.get("trial_id")
             best_metrics = {k: v for k, v in best.metrics.items() if k not in RAY_BOOKKEEPING}
-            result_json = sweep_dir / "trials" / best_trial_id / "result.json"
-            best_policy = json.loads(result_json.read_text())["policy"]
+            best_policy = json.loads((sweep_dir / "trials" / best_trial_id / "result.json").read_text())["policy"]
         n_errored = sum(1 for r in grid if r.error is not None)
         test_metrics: dict[str, Any] = {}
+        if best_trial_id and trial_fn:
+            evaluate_test = False  # a stub trial has no stages to score on test
         if best_trial_id:
-            tracker.set_tags(parent_id, {"u2rle.best_trial_id": best_trial_id})
+            best_run = tracker.find_run(**{"u2rle.trial_id": best_trial_id, "mlflow.parentRunId": parent_id})
+            tracker.set_tags(parent_id, {"u2rle.best_trial_id": best_trial_id,
+                                         "u2rle.best_trial_run_id": best_run or "",
+                                         "u2rle.objective": objective.name, "u2rle.mode": mode})
             params = {f"best.{k}": v for k, v in (best.config or {}).items() if not k.startswith("_")}
             params.update({f"best.merge.{k}": v for k, v in best_policy.items()})  # the policy the trial used
             tracker.log_params(parent_id, params)
@@ -442,7 +477,8 @@ def run_sweep(
                 test_metrics = _evaluate_on_test(sweep_dir / "trials" / best_trial_id, space)
                 tracker.log_metrics(parent_id, test_metrics)
             trial_dir = sweep_dir / "trials" / best_trial_id
-            tracker.log_artifacts(parent_id, [trial_dir / "policy_search.json", trial_dir / "policy_heatmap.png",
+            tracker.log_artifacts(parent_id, [trial_dir / "merge_search.json", trial_dir / "policy_search.json",
+                                              trial_dir / "policy_heatmap.png",
                                               trial_dir / "depth_error.png", trial_dir / "table.md"], "best_trial")
         stage_trainings = len(list((sweep_dir / "cache" / "stages").glob("*/DONE")))
         summary = {"name": name, "experiment": experiment, "best_trial_id": best_trial_id,
@@ -465,6 +501,24 @@ def run_sweep(
     finally:
         if started_ray:
             ray.shutdown()
+
+
+def choose_best(grid, sweep_dir: Path, objective: Objective):
+    """The best finished trial on the merged validation ``objective``, in its direction.
+
+    Candidates are trials that ended without error *and* finished their merge (a
+    ``result.json``; trials stopped early by the scheduler have none); their final
+    ``val/<objective>`` is compared, and ties go to the first. Test metrics are never read.
+    """
+    candidates = []
+    for res in grid:
+        m = res.metrics or {}
+        tid = m.get("trial_id")
+        key = f"val/{objective.name}"
+        if res.error is None and tid and key in m and (sweep_dir / "trials" / tid / "result.json").is_file():
+            candidates.append((res, float(m[key])))
+    i = objective.best_index([v for _, v in candidates])
+    return None if i is None else candidates[i][0]
 
 
 def _evaluate_on_test(trial_dir: Path, space: SearchSpace) -> dict[str, float]:

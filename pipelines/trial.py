@@ -11,18 +11,30 @@ and the paths of its artifacts. It imports nothing from Ray or MLflow; the optio
 passes them to Ray Tune, the debug command to MLflow).
 
 Metric names (stable, also in MLflow): per epoch ``initial/train/loss``,
-``initial/val/depth_err_mean``, ``refine/val/...``; at the end ``val/depth_err_1m`` ..
-``val/depth_err_10m``, ``val/depth_err_mean``, ``val/far_depth_err``, ``val/iou2d``,
-``val/iou3d``, ``val/area_err_m2``, ``val/area_err_pct``, ``val/sigma_coverage`` ... for
-the merged model, the same under ``val_initial/`` and ``val_refine/`` for each stage, and
-``merge/u_threshold``, ``merge/distance_threshold``, ``merge/merged_frac``. Every report
-also carries ``objective``, the value the sweep optimises (the current stage's
-validation metric during training, the merged one at the end).
+``initial/val/depth_err_mean``, ``refine/val/...``, ``refine/val_merged/...``; at the end
+``val/depth_err_1m`` .. ``val/depth_err_10m``, ``val/depth_err_mean``,
+``val/far_depth_err``, ``val/iou2d``, ``val/iou3d``, ``val/area_err_m2``,
+``val/area_err_pct``, ``val/sigma_coverage`` ... for the merged model, the same under
+``val_initial/`` and ``val_refine/`` for each stage and ``val_paper/`` for the merge with
+the paper's fixed 0.2 m / 5 m policy, and ``merge/u_threshold``,
+``merge/distance_threshold``, ``merge/merged_frac``.
+
+``objective`` is the one number the sweep's searcher and scheduler see, comparable across
+trials at every step: the **merged validation objective** (``merge.objective``, its
+direction from :mod:`u2rle.objectives`). Each refinement epoch reports it with
+``refine/epoch`` as the fidelity: the initial stage's cached validation predictions merged
+with that epoch's refinement outputs, thresholds searched as at the end
+(:class:`u2rle.selection.MergedSelector`); the refinement stage's ``best.pt`` is the epoch
+where it is best. Initial-stage epochs report ``objective = NaN`` and no fidelity, so they
+make no scheduler decision. The final report carries the merged objective of the chosen
+checkpoint and policy. ``merge_search.json`` holds the validation table the thresholds
+were chosen from.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import logging
 import time
@@ -36,16 +48,26 @@ import numpy as np
 from pipelines.stage_cache import StageCache
 from u2rle.config import ConfigError, _merge, from_dict, load_yaml, save_config, to_dict
 from u2rle.evaluate import cached_predictions, write_report
-from u2rle.merge import MergePolicy, search_policy
+from u2rle.merge import (
+    DEFAULT_DISTANCE_THRESHOLD_M,
+    DEFAULT_U_THRESHOLD_M,
+    MERGE_HEADS,
+    MERGE_MODES,
+    SEARCH_MODES,
+    MergePolicy,
+    search_policy,
+)
 from u2rle.metrics import evaluate_predictions
+from u2rle.objectives import Objective, get_objective, merge_objectives
 from u2rle.plots import plot_policy_heatmap
+from u2rle.selection import MergedSelector
 from u2rle.train import TrainConfig
 
 __all__ = ["MergeSection", "TrialConfig", "TrialResult", "run_trial", "evaluate_trial", "InjectedFailure"]
 
 log = logging.getLogger(__name__)
 
-OBJECTIVES = {"depth_err_mean": "min", "far_depth_err": "min", "iou2d": "max"}
+PAPER_POLICY = {"u_threshold": DEFAULT_U_THRESHOLD_M, "distance_threshold": DEFAULT_DISTANCE_THRESHOLD_M}
 
 
 @dataclass(frozen=True)
@@ -54,8 +76,14 @@ class MergeSection:
 
     ``u_threshold`` / ``distance_threshold`` (metres): fixed thresholds (e.g. sampled by
     the sweep); left ``None`` they are searched on the validation predictions for
-    ``objective`` over ``u_grid`` x ``d_grid``. ``mode``: ``u2rle`` (both conditions), or
-    the baselines ``distance``, ``uncertainty``, ``initial``, ``refine``.
+    ``objective`` over ``u_grid`` x ``d_grid``, *given* the fixed one when only one is
+    fixed. ``mode``: ``u2rle`` (both conditions), or the baselines ``distance``,
+    ``uncertainty``, ``initial``, ``refine``. ``heads``: what a merged column takes from
+    the refinement stage (``floor``, the paper, or ``floor+ceil+depth``).
+    ``select_refine``: how the refinement stage's ``best.pt`` is chosen: ``merged`` (on
+    this merge's validation objective with this trial's initial stage) or ``stage`` (on
+    the stage's own ``select_metric``, by default its far-wall error; the stage is then
+    shared by trials with other initial stages).
     """
 
     u_threshold: float | None = None
@@ -64,10 +92,21 @@ class MergeSection:
     objective: str = "depth_err_mean"
     u_grid: tuple[float, ...] | None = None
     d_grid: tuple[float, ...] | None = None
+    heads: str = "floor"
+    select_refine: str = "merged"
 
     def __post_init__(self) -> None:
-        if self.objective not in OBJECTIVES:
-            raise ValueError(f"merge.objective must be one of {sorted(OBJECTIVES)}, got {self.objective!r}")
+        get_objective(self.objective, "merge.objective", allowed=merge_objectives())
+        if self.mode not in MERGE_MODES:
+            raise ValueError(f"merge.mode must be one of {MERGE_MODES}, got {self.mode!r}")
+        if self.heads not in MERGE_HEADS:
+            raise ValueError(f"merge.heads must be one of {MERGE_HEADS}, got {self.heads!r}")
+        if self.select_refine not in ("merged", "stage"):
+            raise ValueError(f"merge.select_refine must be 'merged' or 'stage', got {self.select_refine!r}")
+
+    @property
+    def objective_spec(self) -> Objective:
+        return get_objective(self.objective, "merge.objective")
 
 
 @dataclass(frozen=True)
@@ -143,7 +182,8 @@ def _flat(prefix: str, metrics: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def _stage_reporter(stage: str, objective_key: str, report: Callable | None):
+def _stage_reporter(stage: str, report: Callable | None):
+    """Per-epoch records of one stage -> the trial's ``report`` (see the module docstring)."""
     if report is None:
         return None
 
@@ -151,11 +191,59 @@ def _stage_reporter(stage: str, objective_key: str, report: Callable | None):
         metrics = {f"{stage}/{k}": float(v) for k, v in record.items()
                    if isinstance(v, (int, float)) and not isinstance(v, bool) and "/" in k}
         metrics[f"{stage}/epoch"] = float(record["epoch"])
-        value = record.get(f"val/{objective_key}", record.get("train/loss"))
-        metrics["objective"] = float(value) if value is not None else float("nan")
+        # the sweep's one metric: the merged validation objective, known from the refinement
+        # stage's epochs on; NaN before (Tune requires the key in every result)
+        score = record.get("select/score") if stage == "refine" and "val_merged/u_threshold" in record else None
+        metrics["objective"] = float(score) if score is not None else float("nan")
         report(metrics, checkpoint.parent)
 
     return _report
+
+
+def _same_validation(cfg_init: TrainConfig, cfg_ref: TrainConfig) -> TrainConfig:
+    """``cfg_ref`` validating on the initial stage's validation panoramas (the merge needs both)."""
+    if (cfg_ref.val_data or None, None if cfg_ref.val_data else cfg_ref.data) == \
+            (cfg_init.val_data or None, None if cfg_init.val_data else cfg_init.data) \
+            and cfg_ref.max_val_samples == cfg_init.max_val_samples:
+        return cfg_ref
+    val = cfg_init.val_data or f"{cfg_init.data},split=val"
+    return dataclasses.replace(cfg_ref, val_data=val, max_val_samples=cfg_init.max_val_samples)
+
+
+def _predictions(cache: StageCache, init_ckpt, ref_ckpt, lock: str, spec: str, split: str | None,
+                 cfg: TrainConfig):
+    with cache.lock(lock):
+        return cached_predictions(init_ckpt, ref_ckpt, spec, split, cache.root / "predictions", width=cfg.width,
+                                  batch_size=cfg.optim.batch_size, device=cfg.device, precision=cfg.precision,
+                                  channels_last=cfg.channels_last)
+
+
+def choose_policy(pset, m: MergeSection) -> tuple[MergePolicy, Any, dict[str, Any]]:
+    """The merge policy of a trial on validation predictions, and the ``merge_search.json`` record.
+
+    Search modes search the thresholds not fixed by ``m`` (given the fixed one);
+    ``initial`` / ``refine`` are fixed policies and search nothing.
+    """
+    objective = m.objective_spec
+    if m.mode in SEARCH_MODES:
+        search = search_policy(pset, objective=objective.name, u_grid=m.u_grid, d_grid=m.d_grid, mode=m.mode,
+                               fixed_u=m.u_threshold, fixed_d=m.distance_threshold, heads=m.heads)
+        return search.policy, search, search.merge_search_dict()
+    policy = MergePolicy(mode=m.mode, heads=m.heads)
+    score = evaluate_predictions(pset, policy)["merged"][objective.name]
+    record = {"objective": objective.name, "higher_is_better": objective.higher_is_better, "mode": m.mode,
+              "split": "val", "u_grid": None, "d_grid": None, "scores": None,
+              "fixed": {"u_threshold": None, "distance_threshold": None},
+              "chosen": {"u_threshold": None, "distance_threshold": None, "score": float(score)}}
+    return policy, None, record
+
+
+def _rows(pset, policy: MergePolicy) -> dict[str, dict[str, Any]]:
+    """Stage rows, the chosen merge, and the merge with the paper's fixed policy."""
+    rows = evaluate_predictions(pset, policy)
+    paper = MergePolicy(**PAPER_POLICY, mode="u2rle", heads=policy.heads)
+    rows["merged_paper"] = evaluate_predictions(pset, paper)["merged"]
+    return rows
 
 
 def run_trial(
@@ -180,51 +268,48 @@ def run_trial(
     cache = StageCache(cache_root or work / "cache")
     cfg_init = config.stage_config("initial")
     cfg_ref = config.stage_config("refine")
-    (work / "trial.json").write_text(json.dumps(to_dict(config), indent=2))
-    save_config(cfg_init, work / "initial.yaml")
-    save_config(cfg_ref, work / "refine.yaml")
-    objective = config.merge.objective
-
-    if config.inject_failure == "initial":
-        raise InjectedFailure("inject_failure=initial: failing before the initial stage, as asked")
-    init = cache.get_or_train(cfg_init, _stage_reporter("initial", objective, report), progress)
-    if config.inject_failure == "refine":
-        raise InjectedFailure("inject_failure=refine: failing before the refinement stage, as asked")
-    ref = cache.get_or_train(cfg_ref, _stage_reporter("refine", objective, report), progress)
-    if config.inject_failure == "merge":
-        raise InjectedFailure("inject_failure=merge: failing before the merge, as asked")
-
     # both stages must see the same validation panoramas at the same width
     if cfg_init.width != cfg_ref.width:
         raise ConfigError(f"the stages must share the width (initial {cfg_init.width}, refine {cfg_ref.width})")
-    val_spec, val_split = (cfg_init.val_data, None) if cfg_init.val_data else (cfg_init.data, "val")
-    with cache.lock(f"pred-{init.key}-{ref.key}"):
-        pset = cached_predictions(init.checkpoint, ref.checkpoint, val_spec, val_split, cache.root / "predictions",
-                                  width=cfg_init.width, batch_size=cfg_init.optim.batch_size,
-                                  device=cfg_init.device, precision=cfg_init.precision,
-                                  channels_last=cfg_init.channels_last)
-
+    cfg_ref = _same_validation(cfg_init, cfg_ref)
+    (work / "trial.json").write_text(json.dumps(to_dict(config), indent=2))
+    save_config(cfg_init, work / "initial.yaml")
+    save_config(cfg_ref, work / "refine.yaml")
     m = config.merge
-    search = search_policy(pset, objective=objective, u_grid=m.u_grid, d_grid=m.d_grid,
-                           mode=m.mode if m.mode in ("u2rle", "distance", "uncertainty") else "u2rle")
-    if m.u_threshold is None and m.distance_threshold is None and m.mode in ("u2rle", "distance", "uncertainty"):
-        policy = search.policy
-    else:
-        policy = MergePolicy(
-            u_threshold=search.policy.u_threshold if m.u_threshold is None else m.u_threshold,
-            distance_threshold=search.policy.distance_threshold if m.distance_threshold is None
-            else m.distance_threshold,
-            mode=m.mode,
-        )
-    rows = evaluate_predictions(pset, policy)
+    objective = m.objective_spec
+    val_spec, val_split = (cfg_init.val_data, None) if cfg_init.val_data else (cfg_init.data, "val")
+
+    if config.inject_failure == "initial":
+        raise InjectedFailure("inject_failure=initial: failing before the initial stage, as asked")
+    init = cache.get_or_train(cfg_init, _stage_reporter("initial", report), progress)
+    if config.inject_failure == "refine":
+        raise InjectedFailure("inject_failure=refine: failing before the refinement stage, as asked")
+    selector = None
+    if m.select_refine == "merged":
+        init_val = _predictions(cache, init.checkpoint, None, f"pred-{init.key}", val_spec, val_split, cfg_init)
+        if cfg_init.max_val_samples is not None and cfg_init.max_val_samples < len(init_val):
+            init_val = init_val.subset(np.arange(cfg_init.max_val_samples))
+        selector = MergedSelector(init_val, objective.name, m.mode, m.u_grid, m.d_grid, m.u_threshold,
+                                  m.distance_threshold, initial_key=init.key)
+    ref = cache.get_or_train(cfg_ref, _stage_reporter("refine", report), progress, selector=selector)
+    if config.inject_failure == "merge":
+        raise InjectedFailure("inject_failure=merge: failing before the merge, as asked")
+
+    pset = _predictions(cache, init.checkpoint, ref.checkpoint, f"pred-{init.key}-{ref.key}", val_spec, val_split,
+                        cfg_init)
+    policy, search, record = choose_policy(pset, m)
+    rows = _rows(pset, policy)
 
     artifacts = []
     write_report(rows, work, title="validation: initial, refinement, merged",
-                 extra={"policy": policy.to_dict(), "searched": search.to_dict()})
+                 extra={"policy": policy.to_dict(), "searched_on": "val"})
     artifacts += [str(work / "metrics.json"), str(work / "table.md"), str(work / "depth_error.png")]
-    search.save(work / "policy_search.json")
-    plot_policy_heatmap(search, work / "policy_heatmap.png")
-    artifacts += [str(work / "policy_search.json"), str(work / "policy_heatmap.png")]
+    (work / "merge_search.json").write_text(json.dumps(record, indent=1))
+    artifacts.append(str(work / "merge_search.json"))
+    if search is not None:
+        search.save(work / "policy_search.json")
+        plot_policy_heatmap(search, work / "policy_heatmap.png")
+        artifacts += [str(work / "policy_search.json"), str(work / "policy_heatmap.png")]
     if config.overlays:
         artifacts += _draw_overlays(pset, policy, work, config.overlays, val_spec, val_split)
 
@@ -232,28 +317,28 @@ def run_trial(
     metrics.update(_flat("val/", rows["merged"]))
     metrics.update(_flat("val_initial/", rows["initial"]))
     metrics.update(_flat("val_refine/", rows["refine"]))
+    metrics.update(_flat("val_paper/", rows["merged_paper"]))
     metrics["merge/u_threshold"] = float(policy.u_threshold)
     metrics["merge/distance_threshold"] = float(policy.distance_threshold)
-    metrics["merge/searched_score"] = float(search.score)
+    metrics["merge/searched_score"] = float(record["chosen"]["score"])
     metrics["cache/initial_trained"] = float(init.trained_here)
     metrics["cache/refine_trained"] = float(ref.trained_here)
-    metrics["objective"] = float(rows["merged"][objective])
+    metrics["objective"] = float(rows["merged"][objective.name])
     if config.test:
-        test_spec, test_split = (cfg_init.data, "test")
-        with cache.lock(f"pred-{init.key}-{ref.key}"):
-            tset = cached_predictions(init.checkpoint, ref.checkpoint, test_spec, test_split,
-                                      cache.root / "predictions", width=cfg_init.width,
-                                      batch_size=cfg_init.optim.batch_size, device=cfg_init.device,
-                                      precision=cfg_init.precision, channels_last=cfg_init.channels_last)
-        test_rows = evaluate_predictions(tset, policy)
+        tset = _predictions(cache, init.checkpoint, ref.checkpoint, f"pred-{init.key}-{ref.key}", cfg_init.data,
+                            "test", cfg_init)
+        test_rows = _rows(tset, policy)
         (work / "test_metrics.json").write_text(json.dumps(test_rows, indent=2, default=float))
         artifacts.append(str(work / "test_metrics.json"))
         metrics.update(_flat("test/", test_rows["merged"]))
         metrics.update(_flat("test_initial/", test_rows["initial"]))
         metrics.update(_flat("test_refine/", test_rows["refine"]))
+        metrics.update(_flat("test_paper/", test_rows["merged_paper"]))
     seconds = time.perf_counter() - t0
     metrics["time/trial_s"] = seconds
     (work / "result.json").write_text(json.dumps({"metrics": metrics, "policy": policy.to_dict(),
+                                                  "objective": objective.name,
+                                                  "higher_is_better": objective.higher_is_better,
                                                   "stages": {"initial": str(init.checkpoint),
                                                              "refine": str(ref.checkpoint)}}, indent=2))
     if report is not None:
@@ -300,4 +385,4 @@ def evaluate_trial(result_dir: str | Path, split: str = "test") -> dict[str, dic
     pset = cached_predictions(res["stages"]["initial"], res["stages"]["refine"], spec, split,
                               cache.root / "predictions", width=cfg.width, batch_size=cfg.optim.batch_size,
                               device=cfg.device, precision=cfg.precision, channels_last=cfg.channels_last)
-    return evaluate_predictions(pset, MergePolicy.from_dict(res["policy"]))
+    return _rows(pset, MergePolicy.from_dict(res["policy"]))

@@ -110,7 +110,7 @@ def test_merge_selects_expected_columns(mode):
 def test_policy_validation_and_round_trip():
     p = MergePolicy(0.3, 6.0, "distance")
     assert MergePolicy.from_dict(p.to_dict()) == p
-    assert MergePolicy().to_dict() == {"u_threshold": 0.2, "distance_threshold": 5.0, "mode": "u2rle"}
+    assert MergePolicy().to_dict() == {"u_threshold": 0.2, "distance_threshold": 5.0, "mode": "u2rle", "heads": "floor"}
     for bad in (
         {"u_threshold": -0.1},
         {"distance_threshold": -1},

@@ -20,6 +20,8 @@ import logging
 import sys
 from pathlib import Path
 
+from u2rle.objectives import merge_objectives
+
 __all__ = ["main", "build_parser"]
 
 
@@ -140,8 +142,10 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="data spec")
     p.add_argument("--split", choices=["train", "val", "test", "all"], default="test")
     p.add_argument("--policy", type=Path, help="merge policy JSON (default: the paper's 0.2 m / 5 m)")
-    p.add_argument("--search", choices=["depth_err_mean", "far_depth_err", "iou2d"],
-                   help="also search the merge thresholds on this split for this objective")
+    p.add_argument("--search", choices=merge_objectives(), metavar="OBJECTIVE",
+                   help="search the merge thresholds for this objective on the data's validation split and "
+                        f"report --split with them (one of {', '.join(merge_objectives())}); refused with "
+                        "--split val or all")
     p.add_argument("--out", type=Path, default=Path("eval"))
     p.add_argument("--width", type=int)
     p.add_argument("--batch-size", type=int, default=8)

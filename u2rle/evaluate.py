@@ -26,6 +26,7 @@ from typing import Any
 from u2rle.data import open_spec
 from u2rle.inference import predict_dataset
 from u2rle.merge import MergePolicy, PolicySearchResult, search_policy
+from u2rle.objectives import get_objective, merge_objectives
 from u2rle.metrics import evaluate_predictions
 from u2rle.plots import plot_depth_error, plot_policy_heatmap
 from u2rle.predictions import PredictionSet
@@ -36,6 +37,8 @@ from u2rle.train import model_from_checkpoint
 __all__ = ["EvalResult", "cached_predictions", "evaluate_checkpoints", "file_digest", "write_report"]
 
 log = logging.getLogger(__name__)
+
+SEARCH_SPLIT = "val"  # merge thresholds are only ever tuned here
 
 
 def file_digest(path: str | Path, chunk: int = 1 << 20) -> str:
@@ -100,20 +103,35 @@ def write_report(rows: dict[str, dict[str, Any]], out_dir: str | Path, title: st
 def evaluate_checkpoints(initial: str | Path, data: str, split: str | None = "test", refine: str | Path | None = None,
                          policy: MergePolicy | None = None, out_dir: str | Path | None = None,
                          search: str | None = None, **predict_kw: Any) -> EvalResult:
-    """Predict (or reuse the cache), optionally search the policy, score and report."""
+    """Predict (or reuse the cache), optionally search the policy, score and report.
+
+    ``search``: a merge objective (:mod:`u2rle.objectives`); the thresholds are searched on
+    the **validation** split of the same data spec and the split asked for is reported
+    with that policy. Searching on the reported split is refused: ``split`` must not be
+    ``"val"`` nor ``None`` (all splits, which include validation).
+    """
     cache_dir = Path(out_dir) if out_dir else Path(".u2rle-cache")
-    pset = cached_predictions(initial, refine, data, split, cache_dir, **predict_kw)
     result = None
+    searched_on = None
     if search:
-        if not pset.has_refinement:
-            raise ValueError("--search needs a refinement checkpoint")
-        result = search_policy(pset, objective=search)
-        policy = result.policy
+        get_objective(search, "--search", allowed=merge_objectives())
+        if refine is None:
+            raise ValueError("--search needs a refinement checkpoint (--refine)")
+        if split in (SEARCH_SPLIT, None):
+            raise ValueError(f"--search tunes the merge thresholds on the {SEARCH_SPLIT!r} split, so it cannot "
+                             f"report {'all splits' if split is None else repr(split)} (that would tune on the "
+                             f"split it reports); report --split test (or train)")
+        vset = cached_predictions(initial, refine, data, SEARCH_SPLIT, cache_dir, **predict_kw)
+        result = search_policy(vset, objective=search)
+        policy, searched_on = result.policy, SEARCH_SPLIT
+    pset = cached_predictions(initial, refine, data, split, cache_dir, **predict_kw)
     policy = policy or MergePolicy()
     rows = evaluate_predictions(pset, policy)
     if out_dir:
         out = Path(out_dir)
-        extra = {"policy": policy.to_dict(), "data": data, "split": split, "n": len(pset)}
+        extra = {"policy": {**policy.to_dict(), "searched_on": searched_on,
+                            **({"objective": search} if search else {})},
+                 "data": data, "split": split, "n": len(pset)}
         write_report(rows, out, title=f"{data} ({split})", extra=extra)
         if result is not None:
             result.save(out / "policy_search.json")

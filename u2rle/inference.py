@@ -132,8 +132,13 @@ def evaluate_model(
     channels_last: bool = False,
     workers: int = 0,
     stage_loss: Callable | None = None,
-) -> dict[str, Any]:
-    """Validation metrics of one stage (its floor boundary) plus its loss when given."""
+    return_outputs: bool = False,
+) -> dict[str, Any] | tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Validation metrics of one stage (its floor boundary) plus its loss when given.
+
+    ``return_outputs=True`` also returns the raw ``{head: (N, W)}`` outputs (for a
+    selector that scores them merged with another stage, without a second pass).
+    """
     out, loss = run_stage(model, samples, width, batch_size, device, precision, channels_last, workers, stage_loss)
     cols = [s.columns(width) for s in samples]
     gt_floor = np.stack([c[0] for c in cols])
@@ -154,4 +159,4 @@ def evaluate_model(
     metrics = ev.evaluate()
     if loss is not None:
         metrics["loss"] = loss
-    return metrics
+    return (metrics, out) if return_outputs else metrics

@@ -35,12 +35,13 @@ import shapely
 
 from u2rle import geometry
 from u2rle.metrics import FAR_DEPTH_M, MAX_DEPTH_M, _height_like, _to_geometry, _valid_columns, clip_depth
+from u2rle.objectives import get_objective, merge_objectives
 from u2rle.predictions import PredictionSet
 
 __all__ = [
     "MERGE_MODES",
     "SEARCH_MODES",
-    "OBJECTIVES",
+    "MERGE_HEADS",
     "DEFAULT_U_THRESHOLD_M",
     "DEFAULT_DISTANCE_THRESHOLD_M",
     "DEFAULT_U_GRID",
@@ -56,8 +57,9 @@ DEFAULT_U_THRESHOLD_M = 0.2  # the paper's uncertainty threshold (metres)
 DEFAULT_DISTANCE_THRESHOLD_M = 5.0  # the paper's distance threshold (metres)
 MERGE_MODES = ("u2rle", "initial", "refine", "distance", "uncertainty")
 SEARCH_MODES = ("u2rle", "distance", "uncertainty")
-# objective -> higher is better
-OBJECTIVES: dict[str, bool] = {"depth_err_mean": False, "far_depth_err": False, "iou2d": True}
+# what a merged column takes from the refinement stage: its floor boundary (the paper), or
+# also its ceiling boundary and depth head (so a column's heights come from one stage)
+MERGE_HEADS = ("floor", "floor+ceil+depth")
 DEFAULT_U_GRID = np.round(np.arange(0.0, 2.0 + 1e-9, 0.05), 6)  # 41 values, metres
 DEFAULT_D_GRID = np.round(np.arange(0.0, 12.0 + 1e-9, 0.25), 6)  # 49 values, metres
 
@@ -97,11 +99,15 @@ class MergePolicy:
         mode: ``"u2rle"`` (both conditions, the paper), ``"initial"`` (never merge),
             ``"refine"`` (always), ``"distance"`` (``d_init`` alone: the paper's
             "merge on predicted depth alone" baseline), ``"uncertainty"`` (``U`` alone).
+        heads: what a merged column takes from the refinement stage: ``"floor"`` (its
+            floor boundary only, the paper) or ``"floor+ceil+depth"`` (also its ceiling
+            boundary and depth-head output).
     """
 
     u_threshold: float = DEFAULT_U_THRESHOLD_M
     distance_threshold: float = DEFAULT_DISTANCE_THRESHOLD_M
     mode: str = "u2rle"
+    heads: str = "floor"
 
     def __post_init__(self) -> None:
         for name in ("u_threshold", "distance_threshold"):
@@ -113,6 +119,8 @@ class MergePolicy:
             object.__setattr__(self, name, float(v))
         if self.mode not in MERGE_MODES:
             raise ValueError(f"MergePolicy.mode must be one of {MERGE_MODES}, got {self.mode!r}")
+        if self.heads not in MERGE_HEADS:
+            raise ValueError(f"MergePolicy.heads must be one of {MERGE_HEADS}, got {self.heads!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -370,14 +378,13 @@ class PolicyScorer:
         max_depth_m: float = MAX_DEPTH_M,
         far_depth_m: float = FAR_DEPTH_M,
     ) -> None:
-        if objective not in OBJECTIVES:
-            raise ValueError(f"objective must be one of {sorted(OBJECTIVES)}, got {objective!r}")
+        obj = get_objective(objective, "merge search", allowed=merge_objectives())
         if mode not in SEARCH_MODES:
             raise ValueError(f"search mode must be one of {SEARCH_MODES}, got {mode!r}")
         if pset.ref_floor_lat is None:
             raise ValueError("policy search needs a PredictionSet with refinement outputs")
         self.objective, self.mode = objective, mode
-        self.higher_is_better = OBJECTIVES[objective]
+        self.higher_is_better = obj.higher_is_better
         self.max_depth_m, self.far_depth_m = float(max_depth_m), float(far_depth_m)
         h = pset.camera_height_m[:, None]
         d_raw = geometry.floor_lat_to_depth(pset.init_floor_lat, h)  # unclipped: what MergePolicy compares
@@ -547,6 +554,29 @@ class PolicySearchResult:
     baselines: dict[str, float] = field(default_factory=dict)
     trials: tuple[tuple[float, float, float], ...] = ()
     info: dict[str, Any] = field(default_factory=dict)
+    fixed: dict[str, float | None] = field(default_factory=lambda: {"u_threshold": None, "distance_threshold": None})
+
+    def merge_search_dict(self) -> dict[str, Any]:
+        """The ``merge_search.json`` artifact: the whole validation table and the choice.
+
+        ``scores[j][k]`` is the objective at ``(u_grid[j], d_grid[k])``; ``chosen`` is the
+        best cell among those ``fixed`` allows.
+        """
+        if self.table is None:
+            raise ValueError("merge_search.json needs a grid search (this result has no table)")
+        return _jsonable({
+            "objective": self.objective,
+            "higher_is_better": self.higher_is_better,
+            "mode": self.policy.mode,
+            "split": "val",
+            "u_grid": self.u_grid,
+            "d_grid": self.d_grid,
+            "scores": self.table,
+            "fixed": dict(self.fixed),
+            "chosen": {"u_threshold": self.policy.u_threshold, "distance_threshold": self.policy.distance_threshold,
+                       "score": self.score},
+            "baselines": self.baselines,
+        })
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (NaN -> null, inf -> "inf")."""
@@ -563,6 +593,7 @@ class PolicySearchResult:
                 "baselines": self.baselines,
                 "trials": [list(t) for t in self.trials],
                 "info": self.info,
+                "fixed": self.fixed,
             }
         )
 
@@ -589,6 +620,7 @@ class PolicySearchResult:
             baselines={k: (math.nan if v is None else float(v)) for k, v in d.get("baselines", {}).items()},
             trials=tuple(tuple(t) for t in d.get("trials", [])),
             info=d.get("info", {}),
+            fixed=d.get("fixed") or {"u_threshold": None, "distance_threshold": None},
         )
 
     @classmethod
@@ -596,11 +628,30 @@ class PolicySearchResult:
         return cls.from_dict(json.loads(Path(path).read_text()))
 
 
-def best_cell(table: np.ndarray, higher_is_better: bool) -> tuple[int, int]:
-    """Index of the best finite cell; ties go to the smallest ``u`` then the smallest ``d``."""
-    t = np.where(np.isfinite(table), table, -np.inf if higher_is_better else np.inf)
+def best_cell(table: np.ndarray, higher_is_better: bool, allowed: np.ndarray | None = None) -> tuple[int, int]:
+    """Index of the best finite cell among ``allowed`` (all by default).
+
+    Ties go to the smallest ``u`` then the smallest ``d``; when no allowed cell is finite,
+    the first allowed cell.
+    """
+    ok = np.ones(table.shape, dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
+    if not ok.any():
+        raise ValueError("no allowed cell in the threshold table")
+    finite = ok & np.isfinite(table)
+    if not finite.any():
+        return divmod(int(np.flatnonzero(ok)[0]), table.shape[1])
+    t = np.where(finite, table, -np.inf if higher_is_better else np.inf)
     flat = int(np.argmax(t) if higher_is_better else np.argmin(t))
     return divmod(flat, table.shape[1])
+
+
+def _with_value(grid: np.ndarray, value: float | None) -> np.ndarray:
+    if value is None:
+        return grid
+    v = float(value)
+    if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"a fixed merge threshold must be a finite number >= 0 (metres), got {value!r}")
+    return np.unique(np.append(grid, v))
 
 
 def search_policy(
@@ -610,34 +661,52 @@ def search_policy(
     d_grid: np.ndarray | list[float] | None = None,
     mode: str = "u2rle",
     max_depth_m: float = MAX_DEPTH_M,
+    fixed_u: float | None = None,
+    fixed_d: float | None = None,
+    heads: str = "floor",
 ) -> PolicySearchResult:
     """Grid search of the merge thresholds on cached predictions (no retraining).
 
     Args:
-        pset: predictions of both stages with ground truth.
-        objective: ``"depth_err_mean"`` (pooled mean depth error over all valid columns),
-            ``"far_depth_err"`` (pooled over ground-truth depth >= 5 m) or ``"iou2d"``
-            (mean per-sample 2D IoU); see :class:`PolicyScorer`.
+        pset: predictions of both stages with ground truth (the validation split).
+        objective: a merge objective of :mod:`u2rle.objectives` (``"depth_err_mean"``,
+            ``"far_depth_err"``, ``"iou2d"``); its direction comes from the registry.
         u_grid, d_grid: thresholds in metres (defaults :data:`DEFAULT_U_GRID`,
             :data:`DEFAULT_D_GRID`); sorted and de-duplicated here. In mode
             ``"distance"`` the uncertainty grid is ignored and set to ``[0]``; in mode
             ``"uncertainty"`` the distance grid likewise.
         mode: ``"u2rle"``, ``"distance"`` or ``"uncertainty"``.
+        fixed_u, fixed_d: thresholds the caller fixes (sampled by a sweep, or set in a
+            config). The search then picks the best cell *given* them: only the row
+            (column) of the fixed value is allowed, a value not on the grid is added to
+            it, and both fixed means no search. A fixed threshold that the mode ignores
+            is dropped.
+        heads: recorded in the chosen policy (what a merged column takes).
 
     Returns:
-        :class:`PolicySearchResult` with the best policy (ties: smallest thresholds), its
-        score, the full table and the baselines (never / always merge, paper default).
+        :class:`PolicySearchResult` with the chosen policy (ties: smallest thresholds),
+        its score, the full table, the baselines (never / always merge, paper default)
+        and ``fixed``; :meth:`PolicySearchResult.merge_search_dict` is the artifact.
     """
-    ug = _check_grid(u_grid, DEFAULT_U_GRID, "u_grid")
-    dg = _check_grid(d_grid, DEFAULT_D_GRID, "d_grid")
+    if mode == "distance":
+        fixed_u = None
+    elif mode == "uncertainty":
+        fixed_d = None
+    ug = _with_value(_check_grid(u_grid, DEFAULT_U_GRID, "u_grid"), fixed_u)
+    dg = _with_value(_check_grid(d_grid, DEFAULT_D_GRID, "d_grid"), fixed_d)
     if mode == "distance":
         ug = np.zeros(1)
     elif mode == "uncertainty":
         dg = np.zeros(1)
     scorer = PolicyScorer(pset, objective, mode, max_depth_m=max_depth_m)
     table = scorer.table(ug, dg)
-    j, k = best_cell(table, scorer.higher_is_better)
-    policy = MergePolicy(u_threshold=float(ug[j]), distance_threshold=float(dg[k]), mode=mode)
+    allowed = np.ones(table.shape, dtype=bool)
+    if fixed_u is not None:
+        allowed &= (ug == float(fixed_u))[:, None]
+    if fixed_d is not None:
+        allowed &= (dg == float(fixed_d))[None, :]
+    j, k = best_cell(table, scorer.higher_is_better, allowed)
+    policy = MergePolicy(u_threshold=float(ug[j]), distance_threshold=float(dg[k]), mode=mode, heads=heads)
     info = {"n_samples": scorer.n_samples, "n_columns": scorer.n_columns, "max_depth_m": max_depth_m}
     if objective == "iou2d":
         info["n_gt_unusable"] = scorer.n_failed_gt  # left out of the IoU mean, as in the evaluator
@@ -653,4 +722,6 @@ def search_policy(
         higher_is_better=scorer.higher_is_better,
         baselines=scorer.baselines(),
         info=info,
+        fixed={"u_threshold": None if fixed_u is None else float(fixed_u),
+               "distance_threshold": None if fixed_d is None else float(fixed_d)},
     )

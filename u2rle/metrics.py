@@ -636,9 +636,10 @@ def evaluate_predictions(
 
     ``refine`` and ``merged`` are present only when the set has refinement outputs. The
     merged row takes, per column where ``policy`` merges, the refinement stage's floor
-    boundary, and also its ceiling boundary and depth head output (so each column's
-    ceiling-height estimate comes from one stage); ``merged_frac`` is the fraction of all
-    columns merged. Sigma calibration is reported on the initial row only.
+    boundary (``policy.heads == "floor"``, the paper: ceiling boundary and depth head stay
+    the initial stage's) or also its ceiling boundary and depth-head output
+    (``"floor+ceil+depth"``); ``merged_frac`` is the fraction of all columns merged. Sigma
+    calibration is reported on the initial row only.
     """
     common = {
         "gt_depth_m": pset.gt_depth_m,
@@ -671,8 +672,8 @@ def evaluate_predictions(
     )
 
     def pick(init: np.ndarray | None, ref: np.ndarray | None) -> np.ndarray | None:
-        if init is None or ref is None:
-            return init if ref is None else None
+        if policy.heads == "floor" or init is None or ref is None:
+            return init
         return np.where(mask, ref, init)
 
     ev.reset()

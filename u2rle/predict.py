@@ -159,8 +159,9 @@ class Predictor:
                 ref = {k: v[0] for k, v in forward_images(self.refine, x, self.device, self.precision,
                                                           self.channels_last).items()}
                 floor, merged = self.policy.apply(init["floor"], ref["floor"], init["sigma"], camera_height_m)
-                ceil = np.where(merged, ref["ceil"], init["ceil"])
-                depth_head = np.where(merged, ref["depth"], init["depth"])
+                if self.policy.heads != "floor":  # the paper merges the floor boundary only
+                    ceil = np.where(merged, ref["ceil"], init["ceil"])
+                    depth_head = np.where(merged, ref["depth"], init["depth"])
                 stages.append("refine")
             else:
                 stages.append("refine (skipped: no column qualified)")

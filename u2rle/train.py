@@ -7,12 +7,16 @@
 
 The run folder gets ``config.yaml`` (the resolved config), ``metrics.json`` (per-epoch
 training and validation metrics), ``last.pt`` (written every epoch, atomically) and
-``best.pt`` (the epoch with the best validation ``select_metric``). Resuming restores the
+``best.pt`` (the epoch with the best validation ``select_metric``, in the direction
+:mod:`u2rle.objectives` gives it, or the best score of a ``selector``). Resuming restores the
 model, optimiser, epoch and random-number state of ``last.pt``, so a resumed run gives
 the same weights as an uninterrupted one (on CPU, where kernels are deterministic).
 
 The library function :func:`train` takes an optional ``report(metrics, checkpoint_path)``
-callable, called after each epoch; the sweep pipeline passes its tracker through it.
+callable, called after each epoch; the sweep pipeline passes its tracker through it. An
+optional ``selector`` (see :class:`u2rle.selection.MergedSelector`) scores each epoch's
+validation outputs on another objective, e.g. the refinement stage merged with the
+initial stage it is trained against; ``best.pt`` is then chosen on that score.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from u2rle.data.augment import AugmentConfig
 from u2rle.data.targets import LayoutTargets
 from u2rle.losses import initial_loss, refine_loss
 from u2rle.model import ModelConfig, build_model, load_backbone_weights
+from u2rle.objectives import STAGE_DEFAULT_SELECT, get_objective
 from u2rle.runtime import autocast_context, code_revision, resolve_device, seed_everything
 
 __all__ = [
@@ -145,6 +150,9 @@ class TrainConfig:
     ``backbone_weights``: a local torchvision ImageNet ResNet state dict for the encoder.
     ``init_checkpoint``: a u2rle checkpoint of the same stage and architecture to start
     from (fine-tuning, e.g. synthetic -> ZInD); the optimiser starts fresh.
+    ``select_metric``: the validation objective (:mod:`u2rle.objectives`) ``best.pt`` is
+    chosen on, in its registered direction; ``None`` takes the stage's default
+    (initial: ``depth_err_mean``; refinement: ``far_depth_err``, the walls it is for).
     """
 
     stage: str = "initial"
@@ -162,7 +170,7 @@ class TrainConfig:
     seed: int = 0
     max_train_samples: int | None = None
     max_val_samples: int | None = None
-    select_metric: str = "depth_err_mean"
+    select_metric: str | None = None
     backbone_weights: str | None = None
     init_checkpoint: str | None = None
     log_every: int = 10
@@ -178,6 +186,9 @@ class TrainConfig:
             raise ValueError(f"precision must be 'fp32', 'bf16' or 'fp16', got {self.precision!r}")
         if self.workers < 0:
             raise ValueError("workers must be >= 0")
+        if self.select_metric is None:
+            object.__setattr__(self, "select_metric", STAGE_DEFAULT_SELECT[self.stage])
+        get_objective(self.select_metric, "select_metric")  # an unknown name is refused, never replaced
 
     def identity(self) -> dict[str, Any]:
         """The fields that determine the trained weights (not where or how fast)."""
@@ -370,11 +381,16 @@ def train(
     report: Callable[[dict[str, Any], Path], None] | None = None,
     progress: bool = True,
     keep_last: bool = True,
+    selector: Any | None = None,
 ) -> TrainResult:
     """Train one stage; see the module docstring. Returns where the checkpoints are.
 
     ``keep_last=False`` deletes ``last.pt`` once the run has finished (sweeps keep only
     ``best.pt``; a run killed before the end still has its ``last.pt`` to resume from).
+    ``selector``: an object with ``objective`` (:class:`u2rle.objectives.Objective`),
+    ``describe()`` and ``__call__(outputs) -> dict`` (``outputs``: this epoch's
+    ``{head: (N, W)}`` validation outputs); its ``"score"`` chooses ``best.pt`` and its
+    other entries are recorded as ``val_merged/<name>``.
 
     Raises:
         TrainingDiverged: the loss became non-finite (``last.pt``/``best.pt`` untouched).
@@ -408,8 +424,14 @@ def train(
                                  weight_decay=cfg.optim.weight_decay)
     scaler = torch.amp.GradScaler("cuda", enabled=cfg.precision == "fp16" and device.type == "cuda")
 
+    if selector is not None:
+        objective, select_name = selector.objective, f"merged/{selector.objective.name}"
+    else:
+        objective, select_name = get_objective(cfg.select_metric, "select_metric"), cfg.select_metric
+    selection = {"metric": select_name, "higher_is_better": objective.higher_is_better, "split": "val",
+                 **(selector.describe() if selector is not None else {})}
     history: list[dict[str, Any]] = []
-    best: dict[str, Any] = {"epoch": -1, "score": math.inf}
+    best: dict[str, Any] = {"epoch": -1, "score": objective.worst(), "metric": select_name}
     start_epoch, step = 0, 0
     if resume and last_path.is_file():
         ckpt = load_checkpoint(last_path)
@@ -485,18 +507,27 @@ def train(
         record["time/data_wait_s"] = data_time
 
         t1 = time.perf_counter()
+        score = math.nan
         if len(val_samples):
-            val = evaluate_model(model, val_samples, cfg.width, batch_size=cfg.optim.batch_size,
-                                 device=device, precision=cfg.precision, channels_last=cfg.channels_last,
-                                 workers=cfg.workers, stage_loss=lambda p, b: _loss(cfg, p, b))
+            val, outputs = evaluate_model(model, val_samples, cfg.width, batch_size=cfg.optim.batch_size,
+                                          device=device, precision=cfg.precision,
+                                          channels_last=cfg.channels_last, workers=cfg.workers,
+                                          stage_loss=lambda p, b: _loss(cfg, p, b), return_outputs=True)
             record.update({f"val/{k}": v for k, v in val.items() if isinstance(v, (int, float))})
             if val.get("failed"):
                 record["val/failed"] = dict(val["failed"])
+            if selector is not None:
+                picked = selector(outputs)
+                record.update({f"val_merged/{k}": float(v) for k, v in picked.items() if k != "score"})
+                score = float(picked["score"])
+            else:
+                score = float(record.get(f"val/{cfg.select_metric}", math.nan))
+        record["select/score"] = score
         record["time/val_s"] = time.perf_counter() - t1
-        score = float(record.get(f"val/{cfg.select_metric}", record["train/loss"]))
-        improved = math.isfinite(score) and score < float(best["score"])
+        # no validation split: the last epoch is kept (best.pt = last.pt), never a proxy
+        improved = objective.is_better(score, best["score"]) if len(val_samples) else True
         if improved:
-            best = {"epoch": epoch + 1, "score": score, "metric": cfg.select_metric}
+            best = {"epoch": epoch + 1, "score": score, "metric": select_name}
         record["best_epoch"] = best["epoch"]
         history.append(record)
 
@@ -504,8 +535,8 @@ def train(
                         history=history, best=best)
         if improved:
             save_checkpoint(best_path, model, cfg, epoch=epoch, step=step, metrics=record, best=best)
-        _write_json(metrics_path, {"stage": cfg.stage, "select_metric": cfg.select_metric, "best": best,
-                                   "epochs": history})
+        _write_json(metrics_path, {"stage": cfg.stage, "select_metric": select_name, "selection": selection,
+                                   "best": best, "epochs": history})
         log.info("epoch %d/%d: %s", epoch + 1, cfg.optim.epochs,
                  ", ".join(f"{k}={v:.4g}" for k, v in record.items() if isinstance(v, float) and "/" in k
                            and not k.startswith(("val/depth_count", "time"))))
@@ -518,8 +549,8 @@ def train(
             model.load_state_dict(ckpt["state_dict"])
         save_checkpoint(best_path, model, cfg, epoch=len(history) - 1, step=step,
                         metrics=history[-1] if history else {}, best=best)
-    _write_json(metrics_path, {"stage": cfg.stage, "select_metric": cfg.select_metric, "best": best,
-                               "epochs": history})
+    _write_json(metrics_path, {"stage": cfg.stage, "select_metric": select_name, "selection": selection,
+                               "best": best, "epochs": history})
     if not keep_last:  # a finished run needs only best.pt (last.pt holds the optimiser: 3x the size)
         last_path.unlink(missing_ok=True)
     return TrainResult(out, best_path, last_path, int(best["epoch"]), float(best["score"]), history)
