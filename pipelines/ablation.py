@@ -3,8 +3,12 @@
     u2rle ablate --space search_spaces/ablation.yaml --seeds 0,1,2 --out runs/ablation-report
 
 The space file's ``ablation`` section names the seeds and the variants, each a set of
-dotted overrides of the trial (``base: {}``, ``hcm: {shared.model.compression: hcm}``,
-``l1: {initial.loss.floor_loss: l1}``, ``plain: {refine.loss.distance_aware: false}``).
+dotted overrides of the trial. The paper's: ``base: {}``, ``hcm: {shared.model.compression:
+hcm}``, ``l1: {initial.loss.floor_loss: l1}``, ``plain: {refine.loss.distance_aware:
+false}`` (plain L1 floor loss and no L_depth: the paper's distance-aware loss is both its
+Eq. 7 and Eq. 8). Ours, printed beside them when present: ``cphc_attn`` (the attention
+height compression) and ``floor_only`` (``refine.loss.nu: 0``: the depth-weighted floor
+loss without L_depth).
 Every (variant, seed) pair is one trial on Ray Tune, all under one MLflow parent run
 (tag ``u2rle.role = ablation``). Stages that variants share (the refinement stage of
 ``l1``, the initial stage of ``plain``) come from the stage cache, so the grid trains
@@ -34,18 +38,25 @@ __all__ = ["AblationResult", "run_ablation", "TABLES", "aggregate"]
 
 log = logging.getLogger(__name__)
 
-# (table title, paper_tables.json key, [(row label, variant, stage row)])
+# (table title, paper_tables.json key, [(row label, variant, stage row)]). The paper's rows
+# come first with the paper's labels; rows marked "(ours)" are extra variants beside them
+# and appear only when the space defines their variant. Stage rows: ``initial``,
+# ``refine``, ``merged`` (thresholds searched on validation), ``merged_paper`` (the
+# paper's fixed 0.2 m / 5 m policy).
 TABLES: list[tuple[str, str, list[tuple[str, str, str]]]] = [
     ("Two-stage vs single-stage", "ablation_two_stage_zind", [
         ("Initial stage", "base", "initial"),
         ("Refinement stage", "base", "refine"),
-        ("Two-stage (U2RLE)", "base", "merged"),
+        ("Two-stage (U2RLE), paper policy 0.2 m / 5 m", "base", "merged_paper"),
+        ("Two-stage (U2RLE), thresholds searched on val (ours)", "base", "merged"),
     ]),
     ("CPHC vs HCM", "ablation_cphc_zind", [
         ("Initial stage", "base", "initial"),
         ("Initial stage without CPHC", "hcm", "initial"),
+        ("Initial stage, attention CPHC (ours)", "cphc_attn", "initial"),
         ("Refinement stage", "base", "refine"),
         ("Refinement stage without CPHC", "hcm", "refine"),
+        ("Refinement stage, attention CPHC (ours)", "cphc_attn", "refine"),
     ]),
     ("Uncertainty (NLL) vs plain L1 in the initial stage", "ablation_uncertainty_zind", [
         ("Initial stage", "base", "initial"),
@@ -54,8 +65,13 @@ TABLES: list[tuple[str, str, list[tuple[str, str, str]]]] = [
     ("Distance-aware vs plain loss in the refinement stage", "ablation_distance_aware_zind", [
         ("Refinement stage", "base", "refine"),
         ("Without distance-aware loss", "plain", "refine"),
+        ("Depth-weighted floor loss only, no L_depth (ours)", "floor_only", "refine"),
     ]),
 ]
+# the paper's rows: a space must define these variants
+PAPER_VARIANTS = ("base", "hcm", "l1", "plain")
+# the paper's own row names, where ours are labelled more precisely
+PAPER_ROW_NAMES = {"Two-stage (U2RLE), paper policy 0.2 m / 5 m": "Two-stage (U2RLE)"}
 
 SCALARS = ("iou2d", "iou3d", "depth_err_mean", "far_depth_err", "area_err_m2")
 
@@ -107,11 +123,10 @@ def run_ablation(space_path: str | Path, seeds: list[int] | None = None, trackin
     space = load_space(space_path)
     ab = space.ablation or {}
     variants: dict[str, dict[str, Any]] = ab.get("variants") or {}
-    needed = {v for _, _, rows in TABLES for _, v, _ in rows}
-    missing = sorted(needed - set(variants))
+    missing = sorted(set(PAPER_VARIANTS) - set(variants))
     if missing:
         raise ValueError(f"{space_path}: ablation.variants lacks {missing} (the paper's tables need "
-                         f"{sorted(needed)})")
+                         f"{list(PAPER_VARIANTS)})")
     seeds = list(seeds or ab.get("seeds") or [0])
     for ov in variants.values():  # fail early on a bad variant
         space.trial_config({}, [*overrides, *(f"{k}={json.dumps(x)}" for k, x in ov.items())])
@@ -129,7 +144,9 @@ def run_ablation(space_path: str | Path, seeds: list[int] | None = None, trackin
     out_dir.mkdir(parents=True, exist_ok=True)
 
     lines = [f"# Ablations: {space.description.strip() or space.name}", "",
-             f"Test split; mean ± std over seeds {seeds}; merge thresholds searched on validation per trial. "
+             f"Test split; mean ± std over seeds {seeds}. The two-stage model is shown with the paper's fixed "
+             "merge policy (0.2 m / 5 m) and with thresholds searched on validation per trial; rows marked "
+             "(ours) are variants beside the paper's. "
              "Mean depth error (m) by ground-truth depth bin (bin k: k-1 <= d < k m; bin 10: d >= 9 m) and "
              "2D IoU (%).", ""]
     tables: dict[str, str] = {}
@@ -144,6 +161,8 @@ def run_ablation(space_path: str | Path, seeds: list[int] | None = None, trackin
             curves.setdefault(f"{label} [{variant}]", means[label])
         paper_rows = (paper or {}).get(paper_key)
         table = paper_table(means, paper_rows, spreads)
+        for theirs in PAPER_ROW_NAMES.values():  # the paper's merged row used the fixed policy
+            table = table.replace(f"| {theirs} (paper) |", f"| {theirs} (paper, fixed 0.2 m / 5 m) |")
         tables[title] = table
         lines += [f"## {title}", "", table, ""]
     stage_trainings = len(list((sweep_dir / "cache" / "stages").glob("*/DONE")))

@@ -26,8 +26,8 @@ from typing import Any
 from u2rle.data import open_spec
 from u2rle.inference import predict_dataset
 from u2rle.merge import MergePolicy, PolicySearchResult, search_policy
-from u2rle.objectives import get_objective, merge_objectives
 from u2rle.metrics import evaluate_predictions
+from u2rle.objectives import get_objective, merge_objectives
 from u2rle.plots import plot_depth_error, plot_policy_heatmap
 from u2rle.predictions import PredictionSet
 from u2rle.runtime import resolve_device
