@@ -35,6 +35,7 @@ from typing import Any
 
 from u2rle.config import to_dict
 from u2rle.data import parse_data_spec
+from u2rle.fileutil import file_digest
 from u2rle.train import TrainConfig, TrainResult, train
 
 __all__ = ["StageCache", "StageEntry", "code_fingerprint", "data_fingerprint", "stage_key"]
@@ -82,8 +83,6 @@ def stage_key(cfg: TrainConfig) -> tuple[str, dict[str, Any]]:
     }
     for field in ("init_checkpoint", "backbone_weights"):  # starting weights count by content
         if getattr(cfg, field):
-            from u2rle.evaluate import file_digest
-
             identity[f"{field}_sha256"] = file_digest(getattr(cfg, field))
     key = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
     return f"{cfg.stage}-{key}", identity

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from u2rle.data import open_spec
+from u2rle.fileutil import file_digest
 from u2rle.inference import predict_dataset
 from u2rle.merge import MergePolicy, PolicySearchResult, search_policy
 from u2rle.metrics import evaluate_predictions
@@ -33,18 +34,9 @@ from u2rle.runtime import resolve_device
 from u2rle.tables import load_paper_tables, paper_table
 from u2rle.train import model_from_checkpoint
 
-__all__ = ["EvalResult", "cached_predictions", "evaluate_checkpoints", "file_digest", "write_report"]
+__all__ = ["EvalResult", "cached_predictions", "evaluate_checkpoints", "write_report"]
 
 log = logging.getLogger(__name__)
-
-
-def file_digest(path: str | Path, chunk: int = 1 << 20) -> str:
-    """SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass

@@ -34,8 +34,11 @@ import numpy as np
 import shapely
 
 from u2rle import geometry
-from u2rle.metrics import FAR_DEPTH_M, MAX_DEPTH_M, _height_like, _to_geometry, _valid_columns, clip_depth
 from u2rle.predictions import PredictionSet
+from u2rle.scoring import FAR_DEPTH_M, MAX_DEPTH_M, clip_depth
+from u2rle.scoring import camera_height_like as _height_like
+from u2rle.scoring import to_geometry as _to_geometry
+from u2rle.scoring import valid_columns as _valid_columns
 
 __all__ = [
     "MERGE_MODES",

@@ -48,6 +48,10 @@ import numpy as np
 import shapely
 
 from u2rle import geometry
+from u2rle.scoring import FAR_DEPTH_M, MAX_DEPTH_M, MIN_DEPTH_M, clip_depth
+from u2rle.scoring import camera_height_like as _height_like
+from u2rle.scoring import to_geometry as _to_geometry
+from u2rle.scoring import valid_columns as _valid_columns
 
 if TYPE_CHECKING:  # pragma: no cover
     from u2rle.merge import MergePolicy
@@ -82,9 +86,6 @@ __all__ = [
 
 N_DEPTH_BINS = 10  # labels 1..10; label 10 is open-ended (d_gt >= 9 m)
 DEPTH_BIN_WIDTH_M = 1.0
-MAX_DEPTH_M = 50.0  # predicted depths are clipped here; non-finite ones are set to it
-MIN_DEPTH_M = 1e-3  # lower clip of predicted depths (a boundary at the nadir)
-FAR_DEPTH_M = 5.0  # "far" columns: ground-truth depth >= 5 m (the paper's merge distance)
 DELTA1_THRESHOLD = 1.25
 SIGMA_COVERAGE_IDEAL = 0.6827  # P(|y - mu| < sigma) for a calibrated Gaussian
 SIGMA_MIN = 1e-9  # radians; sigma is floored here in the NLL
@@ -137,36 +138,12 @@ def depth_bin_labels(gt_depth_m: np.ndarray) -> np.ndarray:
     return np.where(ok, lab, 0)
 
 
-def clip_depth(depth_m: np.ndarray, max_depth_m: float = MAX_DEPTH_M) -> np.ndarray:
-    """Predicted depths clipped to ``[MIN_DEPTH_M, max_depth_m]``; ``inf``/``NaN`` -> ``max_depth_m``."""
-    d = np.asarray(depth_m, dtype=np.float64)
-    return np.where(np.isfinite(d), np.clip(d, MIN_DEPTH_M, max_depth_m), max_depth_m)
-
-
-def _height_like(camera_height_m: float | np.ndarray, lat: np.ndarray) -> np.ndarray:
-    """Camera height broadcast against ``lat``: scalar, or ``(B,)`` against ``(B, W)``."""
-    h = np.asarray(camera_height_m, dtype=np.float64)
-    if h.ndim == 1 and lat.ndim == 2:
-        if len(h) != lat.shape[0]:
-            raise ValueError(f"camera_height_m has {len(h)} entries for a batch of {lat.shape[0]}")
-        h = h[:, None]
-    return h
-
-
 def floor_depth_m(
     floor_lat: np.ndarray, camera_height_m: float | np.ndarray, max_depth_m: float = MAX_DEPTH_M
 ) -> np.ndarray:
     """Clipped horizontal depth of a predicted floor boundary, ``(W,)`` or ``(B, W)``."""
     lat = np.asarray(floor_lat, dtype=np.float64)
     return clip_depth(geometry.floor_lat_to_depth(lat, _height_like(camera_height_m, lat)), max_depth_m)
-
-
-def _valid_columns(gt_depth_m: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
-    gt = np.asarray(gt_depth_m, dtype=np.float64)
-    ok = np.isfinite(gt) & (gt >= 0)
-    if valid is not None:
-        ok &= np.asarray(valid, dtype=bool)
-    return ok
 
 
 def depth_error_by_bin(
@@ -223,32 +200,6 @@ def star_polygon(
     lat = np.asarray(floor_lat, dtype=np.float64).ravel()
     depth = clip_depth(geometry.floor_lat_to_depth(lat, camera_height_m), max_depth_m)
     return depth[:, None] * geometry.lon_to_dir(geometry.column_lons(len(lat)))
-
-
-def _polygonal(geom: shapely.Geometry) -> shapely.Geometry:
-    """The polygonal parts of a geometry (a Polygon / MultiPolygon, possibly empty)."""
-    parts = [g for g in shapely.get_parts(geom) if g.geom_type in ("Polygon", "MultiPolygon")]
-    if not parts:
-        return shapely.Polygon()
-    return shapely.union_all(parts) if len(parts) > 1 else parts[0]
-
-
-def _to_geometry(polygon: np.ndarray) -> tuple[shapely.Geometry | None, str]:
-    """``(N, 2)`` vertices -> (shapely polygon, status); status is ``ok``, ``repaired`` or a failure."""
-    p = np.asarray(polygon, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 2:
-        return None, "bad_shape"
-    if not np.all(np.isfinite(p)):
-        return None, "nonfinite_vertices"
-    if len(p) < 3:
-        return None, "too_few_vertices"
-    geom = shapely.Polygon(p)
-    if geom.is_valid and geom.area > 0:
-        return geom, "ok"
-    fixed = _polygonal(shapely.make_valid(geom))
-    if fixed.is_empty or fixed.area <= 0:
-        return None, "unrepairable"
-    return fixed, "repaired"
 
 
 def polygon_iou(pred_polygon_m: np.ndarray, gt_polygon_m: np.ndarray) -> tuple[float, str]:
