@@ -4,10 +4,12 @@
     python benchmarks/bench_models.py two_stage [--checkpoint-dir DIR]
     python benchmarks/bench_models.py train_memory --compression cphc
     python benchmarks/bench_models.py loader
+    python benchmarks/bench_models.py model_cost
 
 Each prints JSON records (name, value, unit, config, env, peak RSS) and writes them to --out.
 Times are medians of ``--repeats`` runs after a warm-up; every ratio is taken between
-medians measured in the same process, interleaved run by run.
+medians measured in the same process, interleaved run by run. ``model_cost`` counts
+parameters and multiply-accumulates instead (no timing).
 """
 
 from __future__ import annotations
@@ -255,11 +257,76 @@ def case_loader(args) -> list[dict]:
     return recs
 
 
+def count_macs(model: torch.nn.Module, x: torch.Tensor) -> dict[str, int]:
+    """Multiply-accumulates of one forward of ``model(x)``, per part (``u2rle.model.PARTS``).
+
+    Convolutions, linear layers and matrix products are counted by
+    ``torch.utils.flop_counter.FlopCounterMode`` (2 FLOPs per MAC, from the operator
+    shapes). It does not count ``nn.LSTM`` on the CPU, so the LSTM is added by a forward
+    hook: per layer and direction, ``steps x 4 hidden x (input + hidden)`` (the gate
+    products; element-wise gate arithmetic, BN, ReLU and pooling are not MACs).
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from u2rle.model import PARTS
+
+    lstm_macs = [0]
+
+    def lstm_hook(mod: torch.nn.LSTM, inp: tuple[torch.Tensor, ...], _out: object) -> None:
+        steps = inp[0].shape[1] if mod.batch_first else inp[0].shape[0]
+        batch = inp[0].shape[0] if mod.batch_first else inp[0].shape[1]
+        dirs = 2 if mod.bidirectional else 1
+        for layer in range(mod.num_layers):
+            i = mod.input_size if layer == 0 else mod.hidden_size * dirs
+            lstm_macs[0] += batch * steps * dirs * 4 * mod.hidden_size * (i + mod.hidden_size)
+
+    hooks = [m.register_forward_hook(lstm_hook) for m in model.modules() if isinstance(m, torch.nn.LSTM)]
+    try:
+        with torch.no_grad(), FlopCounterMode(display=False, depth=2) as counter:
+            model(x)
+    finally:
+        for h in hooks:
+            h.remove()
+    flops = counter.get_flop_counts()
+    root = type(model).__name__
+    out = {p: sum(flops.get(f"{root}.{p}", {}).values()) // 2 for p in PARTS}
+    out["rnn"] += lstm_macs[0]
+    total = sum(flops.get("Global", {}).values()) // 2 + lstm_macs[0]
+    if total != sum(out.values()):
+        raise RuntimeError(f"MACs outside the model's parts: total {total}, parts {out}")
+    return out
+
+
+def case_model_cost(args) -> list[dict]:
+    """Parameters and MACs of hcm / cphc / cphc-attn, ResNet-50, 512x1024, batch 1, per stage and part."""
+    from u2rle.model import PARTS
+
+    w, h = 1024, 512
+    x = torch.rand(1, 3, h, w)
+    recs = []
+    for comp in ("hcm", "cphc", "cphc-attn"):
+        for stage in ("initial", "refine"):
+            model = build_model(stage=stage, backbone="resnet50", compression=comp).eval()
+            params = {p: count_parameters(model, p) for p in PARTS}
+            macs = count_macs(model, x)
+            cfg = {"backbone": "resnet50", "compression": comp, "stage": stage, "input": f"{h}x{w}", "batch": 1,
+                   "rnn": "lstm 2x512 bidirectional", "counter": "FlopCounterMode (conv, linear, matmul) + "
+                   "LSTM forward hook (gate products)"}
+            tag = f"resnet50-{comp}-{stage}"
+            recs += [
+                record(f"model_cost/params_m/{tag}", sum(params.values()) / 1e6, "M params", cfg,
+                       parts_m={p: v / 1e6 for p, v in params.items()}),
+                record(f"model_cost/gmac/{tag}", sum(macs.values()) / 1e9, "GMAC", cfg,
+                       parts_gmac={p: v / 1e9 for p, v in macs.items()}),
+            ]
+    return recs
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("case", choices=["speed", "two_stage", "train_memory", "loader"])
+    ap.add_argument("case", choices=["speed", "two_stage", "train_memory", "loader", "model_cost"])
     ap.add_argument("--backbone", default="resnet50", choices=["resnet18", "resnet34", "resnet50"])
-    ap.add_argument("--compression", default="cphc", choices=["hcm", "cphc"])
+    ap.add_argument("--compression", default="cphc", choices=["hcm", "cphc", "cphc-attn"])
     ap.add_argument("--width", type=int, default=1024)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--workers", type=int, default=1)
@@ -267,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     recs = {"speed": case_speed, "two_stage": case_two_stage, "train_memory": case_train_memory,
-            "loader": case_loader}[args.case](args)
+            "loader": case_loader, "model_cost": case_model_cost}[args.case](args)
     emit(recs, args.out)
     return 0
 

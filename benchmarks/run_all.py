@@ -55,6 +55,7 @@ def cases(quick: bool) -> list[tuple[str, list[str], bool]]:
         ("train_memory", ["bench_models.py", "train_memory", "--compression", "cphc", "--repeats", "2"], False),
         ("train_memory_hcm", ["bench_models.py", "train_memory", "--compression", "hcm", "--repeats", "2"], False),
         ("loader", ["bench_models.py", "loader", "--workers", "1"], False),
+        ("model_cost", ["bench_models.py", "model_cost"], False),
         ("render", ["bench_render.py", "--width", "1024", "--n", "20" if quick else "40"], False),
         ("merge", ["bench_merge.py", "--repeats", "3" if quick else "5"], False),
         ("sweep_overhead", ["bench_sweep.py", "overhead", "--trials", "4"], True),

@@ -1,4 +1,9 @@
-"""Shared fixtures. The real ZInD sample is found through ``U2RLE_ZIND_SAMPLE``."""
+"""Shared fixtures.
+
+The real ZInD sample is found by the same rule as ``tests/run.sh``: ``U2RLE_ZIND_SAMPLE``
+when set, else ``<repo>/../shared/data/zind_sample``; tests that need it skip, saying
+where they looked, only when that folder is absent.
+"""
 
 from __future__ import annotations
 
@@ -11,21 +16,22 @@ os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 os.environ.setdefault("DO_NOT_TRACK", "1")
 
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_ZIND_SAMPLE = REPO_ROOT.parent / "shared" / "data" / "zind_sample"
 
-def _zind_sample_root() -> Path | None:
+
+def zind_sample_root() -> Path:
+    """``$U2RLE_ZIND_SAMPLE`` if set (and not empty), else :data:`DEFAULT_ZIND_SAMPLE`."""
     env = os.environ.get("U2RLE_ZIND_SAMPLE")
-    if env:
-        return Path(env)
-    return None
+    return Path(env) if env else DEFAULT_ZIND_SAMPLE
 
 
 @pytest.fixture(scope="session")
 def zind_root() -> Path:
-    root = _zind_sample_root()
-    if root is None:
-        pytest.skip("U2RLE_ZIND_SAMPLE is not set: point it at a ZInD folder (e.g. the public sample tour)")
+    root = zind_sample_root()
     if not root.is_dir():
-        pytest.skip(f"U2RLE_ZIND_SAMPLE={root} does not exist")
+        how = "U2RLE_ZIND_SAMPLE" if os.environ.get("U2RLE_ZIND_SAMPLE") else "the default (U2RLE_ZIND_SAMPLE unset)"
+        pytest.skip(f"ZInD sample not found at {root} ({how}); set U2RLE_ZIND_SAMPLE to a ZInD folder")
     return root
 
 

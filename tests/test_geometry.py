@@ -66,9 +66,10 @@ def test_floor_depth_known_values_and_round_trip():
 
 
 def test_boundary_at_or_above_horizon_is_infinite_not_nan():
-    out = g.floor_lat_to_depth(np.array([0.0, 0.1, -1e-300]), 1.5)
-    assert np.isinf(out[0]) and np.isinf(out[1])
-    assert np.isfinite(out[2]) or np.isinf(out[2])
+    out = g.floor_lat_to_depth(np.array([0.0, 0.1, -1e-300, -0.0]), 1.5)
+    assert np.isposinf(out[0]) and np.isposinf(out[1]) and np.isposinf(out[3])
+    # just below the horizon: 1.5 / tan(1e-300) = 1.5e300 m, huge but finite
+    assert out[2] == pytest.approx(1.5e300, rel=1e-12)
     assert not np.any(np.isnan(out))
     assert np.isinf(g.ceil_lat_to_depth(-0.1, 1.5, 2.8))
 

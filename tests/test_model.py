@@ -12,6 +12,7 @@ import torch.nn.functional as F
 from u2rle.model import (
     CPHC,
     HCM,
+    CPHCAttn,
     ModelConfig,
     ResNet,
     U2RLENet,
@@ -22,7 +23,7 @@ from u2rle.model import (
 from u2rle.model.compression import resize_height, resize_width_circular
 
 BACKBONES = ("resnet18", "resnet34", "resnet50")
-COMPRESSIONS = ("hcm", "cphc")
+COMPRESSIONS = ("hcm", "cphc", "cphc-attn")
 STAGES = ("initial", "refine")
 KEYS = {
     "initial": {"floor", "ceil", "depth", "corner", "sigma"},
@@ -82,6 +83,109 @@ def test_any_height_multiple_of_32(compression: str, h: int) -> None:
         _check_outputs(model(_images(1, h)), "initial", 1, 2 * h)
 
 
+def _block_features(channels: tuple[int, ...], h: int, w: int, seed: int = 0) -> list[torch.Tensor]:
+    """Random encoder-like features of an ``h x w`` image: ``[(1, C_k, h / s_k, w / s_k)]``."""
+    g = torch.Generator().manual_seed(seed)
+    return [torch.rand(1, c, h // s, w // s, generator=g) for c, s in zip(channels, (4, 8, 16, 32), strict=True)]
+
+
+RESNET50_CHANNELS = (256, 512, 1024, 2048)
+
+
+@functools.cache
+def _compression(name: str) -> torch.nn.Module:
+    torch.manual_seed(7)
+    module = {"hcm": HCM(RESNET50_CHANNELS), "cphc": CPHC(RESNET50_CHANNELS), "cphc-attn": CPHCAttn(RESNET50_CHANNELS)}
+    m = module[name].eval()
+    for b in m.modules():  # non-trivial BN statistics, so eval-mode BN is not near the identity
+        if isinstance(b, torch.nn.BatchNorm2d):
+            b.running_mean.uniform_(-0.5, 0.5)
+            b.running_var.uniform_(0.5, 2.0)
+    if name == "cphc-attn":
+        for branch in m.branches:
+            torch.nn.init.normal_(branch.attn.weight)
+    return m
+
+
+@pytest.mark.parametrize("compression", COMPRESSIONS)
+@pytest.mark.parametrize(("h", "w"), [(32, 64), (96, 64), (160, 320), (224, 128), (512, 1024)])
+def test_compression_any_height_and_width(compression: str, h: int, w: int) -> None:
+    # One vector of 4 x 256 = 1024 features per step of 4 columns, for any multiple of 32.
+    m = _compression(compression)
+    with torch.no_grad():
+        out = m(_block_features(RESNET50_CHANNELS, h, w), w // 4)
+    assert out.shape == (1, 1024, w // 4)
+    assert torch.isfinite(out).all()
+
+
+@pytest.mark.parametrize("compression", COMPRESSIONS)
+def test_each_block_fills_its_own_256_channels(compression: str) -> None:
+    # A change confined to block k's feature map changes only output channels
+    # [256 k, 256 (k + 1)) (one branch per block, concatenated along channels).
+    m = _compression(compression)
+    feats = _block_features(RESNET50_CHANNELS, 128, 256, seed=1)
+    with torch.no_grad():
+        ref = m(feats, 64)
+        for k in range(4):
+            changed = [f.clone() for f in feats]
+            changed[k][:, :, 1, 2:4] += 3.0
+            diff = (m(changed, 64) - ref).abs().amax(dim=(0, 2))  # (1024,)
+            inside = torch.zeros(1024, dtype=torch.bool)
+            inside[256 * k : 256 * (k + 1)] = True
+            assert diff[~inside].max() == 0, k
+            assert diff[inside].max() > 1e-3, k
+
+
+def _permute_rows(feats: list[torch.Tensor], seed: int) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return [f[:, :, torch.randperm(f.shape[2], generator=g)] for f in feats]
+
+
+def test_paper_cphc_never_folds_height_into_channels() -> None:
+    # Paper CPHC pools height channel by channel, so the order of the rows in a column
+    # cannot matter: shuffling the rows of every block gives the same output. HCM's
+    # reshape makes channel c * h_k + r of block k "row band r", so the same shuffle
+    # moves values between channels (and its 3x3 convs see the new neighbours).
+    feats = _block_features(RESNET50_CHANNELS, 128, 256, seed=2)
+    shuffled = _permute_rows(feats, seed=3)
+    with torch.no_grad():
+        cphc = _compression("cphc")
+        torch.testing.assert_close(cphc(shuffled, 64), cphc(feats, 64), atol=1e-5, rtol=1e-5)
+        hcm = _compression("hcm")
+        assert (hcm(shuffled, 64) - hcm(feats, 64)).abs().max() > 1e-2
+    # Also height-agnostic in content: every row repeated twice (the same scene at twice
+    # the vertical resolution) gives the same features.
+    doubled = [f.repeat_interleave(2, dim=2) for f in feats]
+    with torch.no_grad():
+        torch.testing.assert_close(cphc(doubled, 64), cphc(feats, 64), atol=1e-5, rtol=1e-5)
+
+
+def test_paper_cphc_keeps_each_channel_apart() -> None:
+    # Within a branch, channel j of the 2-D map before the height pooling feeds output
+    # channel j of that block only: perturb one channel of block 2's map (a forward hook
+    # on its 1x1 reduction) at one pixel and exactly one output channel changes, at the
+    # steps next to that column.
+    m = _compression("cphc")
+    feats = _block_features(RESNET50_CHANNELS, 128, 256, seed=4)
+    j, row, col = 37, 5, 9  # block 2's map is (1, 256, 16, 32); step s covers its column s // 2
+    hook = m.branches[1].reduce.register_forward_hook(
+        lambda _mod, _inp, y: y.index_put((torch.tensor([0]), torch.tensor([j]), torch.tensor([row]),
+                                           torch.tensor([col])), torch.tensor(5.0), accumulate=True))
+    with torch.no_grad():
+        try:
+            changed = m(feats, 64)
+        finally:
+            hook.remove()
+        ref = m(feats, 64)
+    diff = (changed - ref).abs()[0]  # (1024, 64)
+    nz_channels = torch.nonzero(diff.amax(dim=1)).flatten().tolist()
+    assert nz_channels == [256 + j]
+    steps = torch.nonzero(diff[256 + j]).flatten().tolist()
+    # linear up-sampling x2: column 9 -> steps 18, 19 and their neighbours 17, 20
+    assert steps == [17, 18, 19, 20]
+    torch.testing.assert_close(diff[256 + j, 18], torch.tensor(5.0 / 16 * 0.75))  # mean over 16 rows, weight 3/4
+
+
 def test_rnn_none_ablation() -> None:
     model = _model("resnet18", "cphc", "refine", rnn="none").train()
     out = model(_images(2, 128))
@@ -115,13 +219,21 @@ def test_resnet50_hcm_matches_horizonnet_size() -> None:
         count_parameters(model, "decoder")
 
 
+@pytest.mark.parametrize("compression", ["cphc", "cphc-attn"])
 @pytest.mark.parametrize("backbone", ["resnet18", "resnet50"])
-def test_cphc_far_leaner_than_hcm(backbone: str) -> None:
+def test_cphc_far_leaner_than_hcm(backbone: str, compression: str) -> None:
     hcm = count_parameters(_model(backbone, "hcm", "initial"), "compression")
-    cphc = count_parameters(_model(backbone, "cphc", "initial"), "compression")
+    cphc = count_parameters(_model(backbone, compression, "initial"), "compression")
     assert cphc < 0.2 * hcm
     if backbone == "resnet50":
         assert cphc < 1.5e6 and hcm > 40e6
+
+
+def test_paper_cphc_parameter_count() -> None:
+    # Per block: 1x1 conv C_k -> 256 (no bias) + BN (weight, bias): 256 (C_k + 2).
+    for backbone, channels in (("resnet18", (64, 128, 256, 512)), ("resnet50", (256, 512, 1024, 2048))):
+        expected = sum(256 * (c + 2) for c in channels)
+        assert count_parameters(_model(backbone, "cphc", "initial"), "compression") == expected
 
 
 def _roll_check(model: torch.nn.Module, shift: int) -> None:
@@ -143,7 +255,7 @@ def test_rolling_the_image_rolls_the_outputs(backbone: str, compression: str) ->
     # features that enter it must still roll.
     torch.manual_seed(2)
     mlp_model = build_model(backbone=backbone, compression=compression, rnn="none").eval()
-    if compression == "cphc":  # the attention convs start at zero: make them matter
+    if compression == "cphc-attn":  # the attention convs start at zero: make them matter
         for branch in mlp_model.compression.branches:
             torch.nn.init.normal_(branch.attn.weight)
     _roll_check(mlp_model, 32)
@@ -317,6 +429,7 @@ def test_config_round_trip_and_validation() -> None:
     rebuilt.load_state_dict(model.state_dict())
     assert build_model(cfg, stage="initial").config.stage == "initial"
     assert isinstance(build_model(ModelConfig(backbone="resnet18")).compression, CPHC)
+    assert isinstance(build_model(backbone="resnet18", compression="cphc-attn").compression, CPHCAttn)
     assert isinstance(model.compression, HCM)
 
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -336,7 +449,8 @@ def test_config_round_trip_and_validation() -> None:
         {"step_cols": 3},
         {"dropout": 1.5},
         {"sigma_min": 0.0},
-        {"cphc_mid_channels": 130},
+        {"compression": "cphc-attn", "cphc_mid_channels": 130},
+        {"compression": "CPHC"},
         {"hcm_ref_height": 500},
     ):
         with pytest.raises(ValueError):

@@ -13,10 +13,13 @@ import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pipelines.stage_cache import StageCache, stage_key
 from pipelines.trial import InjectedFailure, MergeSection, TrialConfig, run_trial
+from u2rle.merge import DEFAULT_D_GRID, DEFAULT_U_GRID
+from u2rle.predictions import PredictionSet
 
 from .conftest import tiny_train_config
 
@@ -57,11 +60,55 @@ def test_trials_differing_only_in_merge_thresholds_train_each_stage_once(tmp_pat
             "objective"} <= set(b.metrics)
 
 
+def _brute_force_depth_err(pset: PredictionSet, u_grid: np.ndarray, d_grid: np.ndarray) -> np.ndarray:
+    """Merged mean depth error for every grid cell, straight from the paper's rule.
+
+    Written from the definitions (not through u2rle.merge): per column, depth
+    ``d = h / tan(-lat)`` (``inf`` at or above the horizon), ``U = |d(mu + sigma) - d(mu)|``;
+    the refinement's floor boundary is taken where ``U > u`` and ``d(mu) > d``; the
+    error is ``|clip(d_merged, 1e-3, 50) - d_gt|`` (``inf`` -> 50 m) pooled over columns
+    with a finite, non-negative ground truth.
+    """
+    h = pset.camera_height_m[:, None]
+
+    def raw_depth(lat: np.ndarray) -> np.ndarray:
+        return np.where(lat < 0, h / np.tan(np.where(lat < 0, -lat, 1.0)), np.inf)
+
+    d_init, d_ref = raw_depth(pset.init_floor_lat), raw_depth(pset.ref_floor_lat)
+    d_far = raw_depth(pset.init_floor_lat + pset.init_sigma_lat)
+    both = np.isfinite(d_init) & np.isfinite(d_far)
+    unc = np.where(both, np.abs(np.where(both, d_far, 0.0) - np.where(both, d_init, 0.0)), np.inf)
+    gt = pset.gt_depth_m
+    ok = np.isfinite(gt) & (gt >= 0) & pset.valid
+
+    def err(d: np.ndarray) -> np.ndarray:
+        return np.abs(np.where(np.isfinite(d), np.clip(d, 1e-3, 50.0), 50.0) - np.where(ok, gt, 0.0))
+
+    e_init, e_ref = err(d_init)[ok], err(d_ref)[ok]
+    unc, d_init = unc[ok], d_init[ok]
+    table = np.empty((len(u_grid), len(d_grid)))
+    for i, u in enumerate(u_grid):
+        for j, d in enumerate(d_grid):
+            take = (unc > u) & (d_init > d)
+            table[i, j] = np.where(take, e_ref, e_init).sum() / ok.sum()
+    return table
+
+
 def test_searched_policy_when_thresholds_are_not_fixed(tmp_path):
     res = run_trial(_trial(), tmp_path / "t", tmp_path / "cache")
     searched = json.loads((tmp_path / "t" / "policy_search.json").read_text())
     assert res.policy.u_threshold == searched["policy"]["u_threshold"]
-    assert res.metrics["objective"] <= searched["baselines"]["paper_default"] + 1e-9
+    # The default objective (mean depth error, lower is better) over the default grid,
+    # recomputed by brute force on the trial's own cached validation predictions: the
+    # trial reports the grid's minimum, at the policy it chose.
+    (pred_file,) = (tmp_path / "cache" / "predictions").glob("predictions-*.npz")
+    pset = PredictionSet.load(pred_file)
+    table = _brute_force_depth_err(pset, DEFAULT_U_GRID, DEFAULT_D_GRID)
+    assert res.metrics["objective"] == pytest.approx(table.min(), rel=1e-9)
+    i = int(np.flatnonzero(DEFAULT_U_GRID == res.policy.u_threshold)[0])
+    j = int(np.flatnonzero(DEFAULT_D_GRID == res.policy.distance_threshold)[0])
+    assert table[i, j] == pytest.approx(table.min(), rel=1e-9)
+    assert table.max() > table.min()  # the grid does matter on these predictions
 
 
 def test_injected_failure_raises(tmp_path):

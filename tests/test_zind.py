@@ -1,4 +1,4 @@
-"""The ZInD loader on the real sample tour (``U2RLE_ZIND_SAMPLE``)."""
+"""The ZInD loader on the real sample tour (``U2RLE_ZIND_SAMPLE`` or the default path, see conftest)."""
 
 from __future__ import annotations
 
@@ -49,7 +49,14 @@ def test_metric_scale_and_heights(zind_root):
         assert s.camera_height_m == pytest.approx(s.meta["m_per_unit"])
         assert 1.2 < s.camera_height_m < 1.7  # a real tripod height
         assert s.ceiling_height_m > s.camera_height_m + 0.5
-        assert s.meta["m_per_unit"] / smpc == pytest.approx(s.meta["m_per_unit"] / smpc)
+        # metres per unit = this pano's floor_plan_transformation.scale x the floor's scale,
+        # read here straight from the JSON (about 1.435 m on this tour, see its README)
+        _, floor, complete, partial, pano_id = s.meta["pano"].split("/")
+        raw_pano = data["merger"][floor][complete][partial][pano_id]
+        unit = raw_pano["floor_plan_transformation"]["scale"] * data["scale_meters_per_coordinate"][floor]
+        assert s.meta["m_per_unit"] == pytest.approx(unit, rel=1e-12)
+        assert unit == pytest.approx(1.435, abs=5e-4)
+        assert s.ceiling_height_m == pytest.approx(raw_pano["ceiling_height"] * unit, rel=1e-12)
     first = next(s for s in ds if s.name.endswith("pano_15"))
     pano = data["merger"]["floor_01"]["complete_room_01"]["partial_room_01"]["pano_15"]
     scale = pano["floor_plan_transformation"]["scale"] * smpc

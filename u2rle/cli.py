@@ -37,7 +37,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--val-data", help="validation data spec (default: --data with split=val)")
     p.add_argument("--width", type=int, help="panorama width (height = width/2), a multiple of 32")
     p.add_argument("--backbone", choices=["resnet18", "resnet34", "resnet50"])
-    p.add_argument("--compression", choices=["hcm", "cphc"])
+    p.add_argument("--compression", choices=["hcm", "cphc", "cphc-attn"],
+                   help="cphc: the paper's CPHC; hcm: HorizonNet's (ablation); cphc-attn: attention variant")
     p.add_argument("--rnn", choices=["lstm", "none"])
     p.add_argument("--epochs", type=int)
     p.add_argument("--batch-size", type=int)

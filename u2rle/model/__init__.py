@@ -1,15 +1,16 @@
-"""U2RLE network: ResNet encoder, height compression (CPHC or HCM), Bi-LSTM, heads.
+"""U2RLE network: ResNet encoder, height compression (CPHC, HCM or CPHCAttn), Bi-LSTM, heads.
 
 ``build_model(stage=..., backbone=..., compression=...)`` or ``build_model(ModelConfig(...))``;
 see ``network.py`` for the tensor contract.
 """
 
 from u2rle.model.backbone import ResNet, load_backbone_weights
-from u2rle.model.compression import CPHC, HCM
+from u2rle.model.compression import CPHC, HCM, CPHCAttn
 from u2rle.model.network import PARTS, ModelConfig, U2RLENet, build_model, count_parameters
 
 __all__ = [
     "CPHC",
+    "CPHCAttn",
     "HCM",
     "PARTS",
     "ModelConfig",

@@ -1,19 +1,54 @@
 """Height compression: four encoder feature maps -> one feature vector per step of columns.
 
-Both modules map the ResNet block features (see ``backbone.py``)::
+All three modules map the ResNet block features (see ``backbone.py``)::
 
     [f1 (B, C1, H/4, W/4), f2 (B, C2, H/8, W/8), f3 (B, C3, H/16, W/16), f4 (B, C4, H/32, W/32)]
         -> (B, out_channels, S)      S = W / step_cols steps (256 at W = 1024, step_cols = 4)
 
 and work for any input height that is a multiple of 32. Every width operation wraps
 around (the panorama is a loop), so rolling the image by 32 k columns rolls the output
-by 32 k / step_cols steps.
+by 32 k / step_cols steps. ``ModelConfig.compression`` names them:
 
-* :class:`HCM` is HorizonNet's height compression (Sun et al. 2019), the ablation baseline:
-  it reshapes channel and height together and has ~45 M parameters with ResNet-50.
-* :class:`CPHC` is U2RLE's Channel-Preserving Height Compression. The paper gives only
-  "convolution, pooling over height, up-sampling in width, 256 x 1 x 256 per block,
-  concatenated"; the layers below are our design (reasons in the class docstring).
+* ``hcm`` -> :class:`HCM`, HorizonNet's height compression (Sun et al. 2019), the ablation
+  baseline: per block, height-halving convolutions, then channel and height reshaped
+  together (32x8, 64x4, 128x2, 256x1 -> 1024 with ResNet-50); ~45 M parameters.
+* ``cphc`` -> :class:`CPHC`, U2RLE's Channel-Preserving Height Compression as the paper
+  describes it (main text, section "Channel-preserving Height Compression", and the
+  supplement): blocks 1-4 each go through their own branch of "convolution, pooling, and
+  up-sampling" to 256 x 1 x 256 (channels x height x width at W = 1024), and the four are
+  concatenated along channels (1024 per column step). Height is pooled to 1, never
+  reshaped into channels.
+* ``cphc-attn`` -> :class:`CPHCAttn`, an alternative of ours (not the paper's): learned
+  attention over height plus a soft-argmax row coordinate per column, with a 128-channel
+  bottleneck.
+
+CPHC: what the paper fixes and what we chose
+--------------------------------------------
+Fixed by the paper: one branch per block; convolution, pooling over height, up-sampling in
+width, in that order; 256 x 1 x 256 per block; concatenation along channels; no mixing
+of channel and height. Not given (the supplement's figure is missing from the seed):
+kernel sizes, the number of layers, the pooling type. Our choices, per block k:
+
+1. ``reduce``: 1x1 conv ``C_k -> 256``, BN, ReLU: channel reduction to the output width,
+   pixel by pixel, so nothing about rows can reach the channels. Why not a 3x3: a full
+   3x3 ``C_k -> 256`` on all four maps costs ~18 GMAC at 512 x 1024 with ResNet-50, close
+   to HCM's ~26 GMAC (and the two-stage model runs two compressions); a depthwise 3x3
+   after the 1x1 is cheap in MACs (~0.1 G) but memory-bound, and more than doubled the
+   module's CPU time (0.3 s -> 0.7 s, one thread). Vertical context is already in the
+   features: the encoder's receptive fields span 35 px (block 1) to the whole image.
+2. Pooling over height to 1: the *mean* over all rows of the column, per channel
+   (adaptive, so any input height works, and deterministic on CUDA). A mean rather than a
+   max because the heads must output *where* the boundaries are: the column mean of a
+   "below the floor boundary" indicator channel is the fraction of the column that is
+   floor, i.e. the boundary's row, whereas a max only says whether floor is present.
+3. Up-sampling in width to S with :func:`resize_width_circular` (linear, wrap-around;
+   the identity for block 1 at ``step_cols = 4``).
+
+No pre-pooling, no attention, no coordinate channels: output channel j of branch k at
+step s depends only on channel j of block k's ``reduce`` map, in the columns next to s,
+and not on the order of the rows (``tests/test_model.py`` checks both). With ResNet-50
+at 512 x 1024 this costs ~4.1 GMAC and ~1.0 M parameters (measured numbers in
+``benchmarks/results.json``, records ``model_cost/...``).
 """
 
 from __future__ import annotations
@@ -148,11 +183,54 @@ class HCM(nn.Module):
         return torch.cat(out, dim=1)  # (B, C, S)
 
 
+
+
 # ---------------------------------------------------------------------------- CPHC
 
 
 class CPHCBranch(nn.Module):
-    """One CPHC block branch: ``(B, c, h, w) -> (B, out_c, out_w)``; height pooled, never reshaped.
+    """One block's branch of the paper's CPHC: ``(B, c, h, w) -> (B, out_c, out_w)``.
+
+    ``reduce`` (1x1 conv c -> out_c, BN, ReLU) -> mean over height -> circular width
+    resize (see the module docstring for why these layers).
+    """
+
+    def __init__(self, in_c: int, out_c: int) -> None:
+        super().__init__()
+        self.reduce = nn.Sequential(nn.Conv2d(in_c, out_c, 1, bias=False), nn.BatchNorm2d(out_c), nn.ReLU(inplace=True))
+
+    def forward(self, x: torch.Tensor, out_w: int) -> torch.Tensor:
+        y = self.reduce(x)  # (B, out_c, h, w)
+        y = y.mean(dim=2)  # (B, out_c, w): pooling over height, channel by channel
+        return resize_width_circular(y, out_w)  # (B, out_c, S)
+
+
+class CPHC(nn.Module):
+    """Channel-Preserving Height Compression as the U2RLE paper describes it.
+
+    Args:
+        in_channels: the four block channel counts (C1..C4).
+        out_channels: channels per block (256 in the paper, 1024 in all).
+
+    Shapes: four features (see the module docstring) -> ``(B, 4 out_channels, S)``;
+    channels ``[k out_channels, (k + 1) out_channels)`` come from block ``k + 1`` alone.
+    """
+
+    def __init__(self, in_channels: Sequence[int], out_channels: int = 256) -> None:
+        super().__init__()
+        self.branches = nn.ModuleList(CPHCBranch(c, out_channels) for c in in_channels)
+        self.out_channels = out_channels * len(self.branches)
+
+    def forward(self, feats: Sequence[torch.Tensor], out_w: int) -> torch.Tensor:
+        out = [b(f, out_w) for b, f in zip(self.branches, feats, strict=True)]  # 4 x (B, out_c, S)
+        return torch.cat(out, dim=1)  # (B, 4 out_c, S)
+
+
+# ----------------------------------------------------------------------- CPHC-attn
+
+
+class CPHCAttnBranch(nn.Module):
+    """One ``cphc-attn`` block branch: ``(B, c, h, w) -> (B, out_c, out_w)``; height pooled, never reshaped.
 
     1. (block 1 only) 2x1 average pooling in height: halves the cost of step 2 on the
        largest map, where rows are 4 image pixels apart and highly redundant.
@@ -160,8 +238,8 @@ class CPHCBranch(nn.Module):
        it cheap on 2-D maps (a 3x3 here would cost 9x more).
     3. ``attn``: 3x3 wrap-padded conv mid -> G logits per pixel (tiny: G outputs) that sees
        the vertical context a boundary needs; softmax over height gives G attention maps
-       per column. Each head pools its own mid / G channels (channel-preserving: channel
-       j of the output is a weighted mean of channel j over the rows of that column).
+       per column. Each head pools its own mid / G channels (channel j of the pooled map
+       is a weighted mean of channel j over the rows of that column).
     4. Max over height of all mid channels, as a second, peak-sensitive summary.
     5. Per head, the attention-weighted mean of the row coordinate (a soft-argmax):
        pooling discards *where* in the column a feature was, which is exactly what the
@@ -206,8 +284,8 @@ class CPHCBranch(nn.Module):
         return resize_width_circular(y, out_w)  # (B, out_c, S)
 
 
-class CPHC(nn.Module):
-    """Channel-Preserving Height Compression (U2RLE, our layer design).
+class CPHCAttn(nn.Module):
+    """Attention height compression (``cphc-attn``, our design; not the paper's CPHC).
 
     Args:
         in_channels: the four block channel counts (C1..C4).
@@ -217,15 +295,13 @@ class CPHC(nn.Module):
 
     Shapes: four features (see the module docstring) -> ``(B, 4 out_channels, S)``.
 
-    Why this design: the paper's point is not to fold height into channels (HCM's
-    reshape ties each channel group to one fixed band of rows, costs ~45 M parameters
-    and only works at one input height). Pooling over height per channel keeps channel
-    meanings intact and is height-agnostic. The dense work is one 1x1 reduction per block
-    (~1.6 GMAC and ~0.8 M parameters at 512 x 1024 with ResNet-50, versus ~25 GMAC and
-    ~45 M for HCM), so two CPHC models
-    cost little more than two encoders; learned attention chooses the rows that matter in
-    each column (the wall boundaries), max-pooling keeps sharp peaks, and the soft-argmax
-    coordinate restores the vertical position that pooling would otherwise lose.
+    Why this design: like CPHC it pools height per channel instead of folding it into
+    channels, but through learned attention: the dense work is one 1x1 reduction to a
+    128-channel bottleneck per block (~1.6 GMAC and ~0.8 M parameters at 512 x 1024 with
+    ResNet-50, versus ~26 GMAC and ~45 M for HCM); attention chooses the rows that matter
+    in each column (the wall boundaries), max-pooling keeps sharp peaks, and a soft-argmax
+    row coordinate per head (so the pooled vector does carry one number per head that
+    depends on height) restores the vertical position that pooling would otherwise lose.
     """
 
     def __init__(
@@ -234,7 +310,7 @@ class CPHC(nn.Module):
         super().__init__()
         pools = (2, 1, 1, 1)  # 2x1 height pooling on block 1 only (see CPHCBranch)
         self.branches = nn.ModuleList(
-            CPHCBranch(c, mid_channels, out_channels, heads, p)
+            CPHCAttnBranch(c, mid_channels, out_channels, heads, p)
             for c, p in zip(in_channels, pools, strict=True)
         )
         self.out_channels = out_channels * len(self.branches)

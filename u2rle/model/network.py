@@ -35,10 +35,10 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from u2rle.model.backbone import RESNET_SPECS, ResNet
-from u2rle.model.compression import CPHC, HCM
+from u2rle.model.compression import CPHC, HCM, CPHCAttn
 
 STAGES = ("initial", "refine")
-COMPRESSIONS = ("hcm", "cphc")
+COMPRESSIONS = ("hcm", "cphc", "cphc-attn")
 RNNS = ("lstm", "none")
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -66,7 +66,8 @@ class ModelConfig:
     Attributes:
         stage: "initial" (adds the sigma head) or "refine".
         backbone: "resnet18", "resnet34" or "resnet50".
-        compression: "cphc" (U2RLE) or "hcm" (HorizonNet, ablation).
+        compression: "cphc" (U2RLE's CPHC as the paper describes it), "hcm" (HorizonNet,
+            ablation) or "cphc-attn" (our attention variant); see ``compression.py``.
         rnn: "lstm" (bidirectional LSTM over the steps) or "none" (per-step MLP, ablation).
         rnn_hidden: LSTM hidden size per direction (the MLP's width is 2 x this).
         rnn_layers: LSTM layers.
@@ -75,9 +76,10 @@ class ModelConfig:
         step_cols: image columns predicted per sequence step (power of two, <= 32).
         sigma_min: lower bound of sigma, radians.
         min_depth: lower bound of depth, metres.
-        cphc_channels: CPHC output channels per block (4 blocks -> 4 x this).
-        cphc_mid_channels: CPHC channels after the 1x1 reduction.
-        cphc_heads: CPHC attention heads over height per block.
+        cphc_channels: CPHC / cphc-attn output channels per block (4 blocks -> 4 x this).
+        cphc_mid_channels: cphc-attn only: channels after the 1x1 reduction.
+        cphc_heads: cphc-attn only: attention heads over height per block (must divide
+            cphc_mid_channels).
         hcm_ref_height: input height at which HCM's per-block heights are fixed (8, 4, 2, 1 at 512).
         hcm_out_scale: HCM channel divisor per block (HorizonNet: 8).
     """
@@ -120,6 +122,11 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.step_cols must be a power of two <= 32, got {self.step_cols}")
         if self.sigma_min <= 0 or self.min_depth <= 0:
             raise ValueError("ModelConfig.sigma_min and min_depth must be > 0")
+        if self.compression == "cphc-attn" and self.cphc_mid_channels % self.cphc_heads:
+            raise ValueError(
+                f"ModelConfig.cphc_mid_channels ({self.cphc_mid_channels}) must be divisible by "
+                f"cphc_heads ({self.cphc_heads})"
+            )
         if self.hcm_ref_height % 512 != 0:
             raise ValueError(
                 f"ModelConfig.hcm_ref_height must be a multiple of 512, got {self.hcm_ref_height}"
@@ -157,7 +164,7 @@ class U2RLENet(nn.Module):
     """U2RLE network for one stage; see the module docstring for the tensor contract.
 
     Parts (also the ``part`` names of :func:`count_parameters`): ``encoder`` (ResNet),
-    ``compression`` (HCM or CPHC), ``rnn`` (LSTM or per-step MLP), ``heads`` (one linear
+    ``compression`` (HCM, CPHC or CPHCAttn), ``rnn`` (LSTM or per-step MLP), ``heads`` (one linear
     layer predicting ``len(outputs) x step_cols`` values per step).
     """
 
@@ -173,8 +180,10 @@ class U2RLENet(nn.Module):
             self.compression: nn.Module = HCM(
                 self.encoder.channels, config.hcm_ref_height, config.hcm_out_scale
             )
+        elif config.compression == "cphc":
+            self.compression = CPHC(self.encoder.channels, config.cphc_channels)
         else:
-            self.compression = CPHC(
+            self.compression = CPHCAttn(
                 self.encoder.channels, config.cphc_channels, config.cphc_mid_channels, config.cphc_heads
             )
         feat_c = self.compression.out_channels
