@@ -131,7 +131,9 @@ def test_numerically_safe(sigma_value: float, error: float) -> None:
         assert torch.isfinite(total), (fn.__name__, total)
         assert all(torch.isfinite(t) for t in parts.values())
         for name, v in pred.items():
-            assert v.grad is None or torch.isfinite(v.grad).all(), (fn.__name__, name)
+            if fn is refine_loss and name == "sigma":  # the refinement stage has no sigma head
+                continue
+            assert v.grad is not None and torch.isfinite(v.grad).all(), (fn.__name__, name)
 
 
 def test_all_invalid_gives_zero_loss() -> None:

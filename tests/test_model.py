@@ -328,7 +328,8 @@ def test_state_dict_uses_torchvision_names(backbone: str) -> None:
     for key, shape in TORCHVISION_KEYS[backbone].items():
         assert tuple(state[key].shape) == shape, key
     assert not any(k.startswith(("fc.", "avgpool")) for k in state)
-    assert "layer1.0.downsample.0.weight" not in state or backbone == "resnet50"
+    # layer 1 changes the channels (64 -> 256) only in the bottleneck ResNet
+    assert ("layer1.0.downsample.0.weight" in state) == (backbone == "resnet50")
     if backbone == "resnet50":  # torchvision's v1.5 bottleneck: the stride is on the 3x3
         assert encoder.layer2[0].conv1.stride == (1, 1) and encoder.layer2[0].conv2.stride == (2, 2)
     model_keys = _model(backbone, "cphc", "refine").state_dict()

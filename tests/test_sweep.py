@@ -64,11 +64,18 @@ def test_sweep_into_mlflow_with_a_failing_trial_and_the_stage_cache(tmp_path):
     # four trials, two distinct stages: trials differing only in merge thresholds (or failing
     # after the initial stage) reuse the cached stages
     assert res.stage_trainings == 2
-    assert res.best_policy["u_threshold"] in (0.1, 0.3)
 
     client, runs = _runs(uri, "tiny")  # the experiment is named after the space file
     parents = [r for r in runs if r.data.tags.get("u2rle.role") == "sweep"]
     children = [r for r in runs if r.data.tags.get("u2rle.role") == "trial"]
+    # the best policy is that of the finished trial with the lowest validation depth error
+    # (the default objective), read back from what each trial logged
+    finished = [r for r in children if r.info.status == "FINISHED"]
+    assert sorted(r.data.metrics["merge/u_threshold"] for r in finished) == [0.1, 0.3]
+    lowest = min(r.data.metrics["val/depth_err_mean"] for r in finished)
+    argmin = {r.data.metrics["merge/u_threshold"] for r in finished if r.data.metrics["val/depth_err_mean"] == lowest}
+    assert res.best_policy["u_threshold"] in argmin
+    assert res.best_metrics["val/depth_err_mean"] == pytest.approx(lowest)
     assert len(parents) == 1 and len(children) == 4
     parent = parents[0]
     assert parent.info.status == "FINISHED"

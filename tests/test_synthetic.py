@@ -17,10 +17,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import shapely
 from shapely.geometry import Point, Polygon
 
 from u2rle import geometry
 from u2rle.data import SampleList, open_dataset
+from u2rle.data.augment import pano_stretch
 from u2rle.data.render import (
     LABEL_CEILING,
     LABEL_FLOOR,
@@ -56,13 +58,32 @@ def _digest(img: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(img).tobytes()).hexdigest()
 
 
-def _expected_labels(sample, width: int) -> np.ndarray:
-    """Labels from the ground truth alone: floor below floor_lat, ceiling above ceil_lat."""
-    floor_lat, ceil_lat, _ = sample.columns(width)
-    lat = geometry.row_to_lat(np.arange(width // 2), width // 2)[:, None]
-    return np.where(
-        lat < floor_lat[None], LABEL_FLOOR, np.where(lat > ceil_lat[None], LABEL_CEILING, LABEL_WALL)
-    )
+def _labels_by_shapely(room, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Layout labels computed without u2rle's ray casting: ``(labels (H, W), margin (H, W))``.
+
+    Each column's horizontal ray (longitude ``((c + 0.5) / W - 0.5) 2 pi``, direction
+    ``(-sin, cos)``) is intersected with the room outline by shapely; the nearest hit is
+    the wall distance ``d``. A pixel (latitude ``(0.5 - (r + 0.5) / H) pi``) is floor when
+    its floor point lies nearer than the wall (``h_cam / tan(-lat) < d``), ceiling when
+    its ceiling point does (``(h_ceil - h_cam) / tan(lat) < d``), wall otherwise.
+    ``margin`` is ``|point distance / d - 1|`` (how near the pixel is to a boundary).
+    """
+    h = width // 2
+    lon = ((np.arange(width) + 0.5) / width - 0.5) * 2 * np.pi
+    far = 1e3
+    rays = shapely.linestrings(np.stack([np.zeros((width, 2)), far * np.stack([-np.sin(lon), np.cos(lon)], 1)], 1))
+    hits = shapely.intersection(rays, shapely.Polygon(room.polygon).exterior)
+    xy, col = shapely.get_coordinates(hits, return_index=True)
+    wall = np.full(width, np.inf)
+    np.minimum.at(wall, col, np.hypot(xy[:, 0], xy[:, 1]))
+    assert np.all(np.isfinite(wall))
+    lat = ((0.5 - (np.arange(h) + 0.5) / h) * np.pi)[:, None]  # (H, 1)
+    with np.errstate(divide="ignore"):
+        floor_d = np.where(lat < 0, room.camera_height / np.tan(-lat), np.inf)  # (H, 1)
+        ceil_d = np.where(lat > 0, (room.ceiling_height - room.camera_height) / np.tan(lat), np.inf)
+    point_d = np.minimum(floor_d, ceil_d)  # (H, 1): where the pixel's ray meets floor or ceiling
+    labels = np.where(floor_d < wall[None], LABEL_FLOOR, np.where(ceil_d < wall[None], LABEL_CEILING, LABEL_WALL))
+    return labels, np.abs(point_d / wall[None] - 1.0)
 
 
 # --------------------------------------------------------------------------------------
@@ -189,12 +210,16 @@ def test_same_image_in_a_child_process_and_from_a_pickle(tmp_path: Path):
 # --------------------------------------------------------------------------------------
 @pytest.mark.parametrize("width", [256, 512])
 def test_label_map_is_the_ground_truth(width: int):
+    # The rendered label map against labels from shapely ray-outline intersections (no
+    # u2rle geometry): equal at every pixel except, at most, within 1e-9 of a boundary.
     ds = open_synthetic(n=16, seed=3)
     for i in range(16):
-        s = ds[i]
-        np.testing.assert_array_equal(
-            render_room(s.render.room, width, layers="labels"), _expected_labels(s, width)
-        )
+        room = ds[i].render.room
+        got = render_room(room, width, layers="labels")
+        want, margin = _labels_by_shapely(room, width)
+        assert got.shape == want.shape == (width // 2, width)
+        assert np.all((got == want) | (margin < 1e-9)), i
+        assert len(np.unique(got)) == 3
 
 
 def test_wall_hits_agree_with_geometry():
@@ -250,8 +275,7 @@ def test_rgb_edges_sit_on_the_ground_truth():
 
 
 def test_stretched_labels_match_the_stretched_room():
-    augment = pytest.importorskip("u2rle.data.augment", reason="u2rle.data.augment is not available yet")
-    stretch = augment.pano_stretch
+    stretch = pano_stretch
     kwargs = (
         {"interpolation": cv2.INTER_NEAREST}
         if "interpolation" in inspect.signature(stretch).parameters
@@ -364,7 +388,6 @@ def test_export_u2rle_round_trip(tmp_path: Path):
 
 
 def test_export_horizonnet(tmp_path: Path):
-    pytest.importorskip("u2rle.data.horizonnet", reason="u2rle.data.horizonnet is not available yet")
     assert export(tmp_path, n=2, seed=0, width=W, fmt="horizonnet") == 2
     assert len(list((tmp_path / "img").iterdir())) == 2 and len(list((tmp_path / "label_cor").iterdir())) == 2
     with pytest.raises(ValueError):

@@ -47,7 +47,7 @@ kernel sizes, the number of layers, the pooling type. Our choices, per block k:
 No pre-pooling, no attention, no coordinate channels: output channel j of branch k at
 step s depends only on channel j of block k's ``reduce`` map, in the columns next to s,
 and not on the order of the rows (``tests/test_model.py`` checks both). With ResNet-50
-at 512 x 1024 this costs ~4.1 GMAC and ~1.0 M parameters (measured numbers in
+at 512 x 1024 this costs 4.0 GMAC and 0.99 M parameters (measured numbers in
 ``benchmarks/results.json``, records ``model_cost/...``).
 """
 
