@@ -456,3 +456,23 @@ def test_config_round_trip_and_validation() -> None:
     ):
         with pytest.raises(ValueError):
             build_model(**bad)
+
+
+def test_checkpoint_of_the_former_cphc_name_loads_as_cphc_attn(tmp_path) -> None:
+    # Checkpoints saved when the attention design was called "cphc" carry attn weights,
+    # which the paper CPHC never has: they load as cphc-attn, with the same outputs.
+    from u2rle.train import model_from_checkpoint
+
+    old = _model("resnet18", "cphc-attn", "refine").eval()
+    cfg = {**dataclasses.asdict(old.config), "compression": "cphc"}
+    torch.save({"state_dict": old.state_dict(), "model_config": cfg}, tmp_path / "old.pt")
+    loaded, _ = model_from_checkpoint(tmp_path / "old.pt")
+    assert loaded.config.compression == "cphc-attn" and isinstance(loaded.compression, CPHCAttn)
+    x = _images(1, 64, seed=9)
+    with torch.no_grad():
+        for k, v in old(x).items():
+            torch.testing.assert_close(loaded(x)[k], v)
+    # a paper-CPHC checkpoint keeps its name
+    new = _model("resnet18", "cphc", "refine")
+    torch.save({"state_dict": new.state_dict(), "model_config": dataclasses.asdict(new.config)}, tmp_path / "new.pt")
+    assert isinstance(model_from_checkpoint(tmp_path / "new.pt")[0].compression, CPHC)

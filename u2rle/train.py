@@ -39,7 +39,7 @@ from u2rle.data import open_spec
 from u2rle.data.augment import AugmentConfig
 from u2rle.data.targets import LayoutTargets
 from u2rle.losses import initial_loss, refine_loss
-from u2rle.model import ModelConfig, build_model, load_backbone_weights
+from u2rle.model import ModelConfig, build_model, load_backbone_weights, saved_model_config
 from u2rle.runtime import autocast_context, code_revision, resolve_device, seed_everything
 
 __all__ = [
@@ -268,6 +268,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"{path}: not a loadable u2rle checkpoint ({exc})") from exc
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "model_config" not in ckpt:
         raise ValueError(f"{path}: not a u2rle checkpoint (no state_dict/model_config)")
+    ckpt["model_config"] = saved_model_config(ckpt["model_config"], ckpt["state_dict"])  # older names
+    if isinstance(ckpt.get("config"), dict) and isinstance(ckpt["config"].get("model"), dict):
+        ckpt["config"]["model"] = saved_model_config(ckpt["config"]["model"], ckpt["state_dict"])
     return ckpt
 
 

@@ -6,7 +6,7 @@ see ``network.py`` for the tensor contract.
 
 from u2rle.model.backbone import ResNet, load_backbone_weights
 from u2rle.model.compression import CPHC, HCM, CPHCAttn
-from u2rle.model.network import PARTS, ModelConfig, U2RLENet, build_model, count_parameters
+from u2rle.model.network import PARTS, ModelConfig, U2RLENet, build_model, count_parameters, saved_model_config
 
 __all__ = [
     "CPHC",
@@ -19,4 +19,5 @@ __all__ = [
     "build_model",
     "count_parameters",
     "load_backbone_weights",
+    "saved_model_config",
 ]

@@ -28,7 +28,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn as nn
@@ -291,6 +293,22 @@ def build_model(config: ModelConfig | None = None, /, **options: object) -> U2RL
         raise TypeError(f"unknown model option(s) {unknown}; valid options: {sorted(fields)}")
     config = dataclasses.replace(config, **options) if config is not None else ModelConfig(**options)
     return U2RLENet(config)
+
+
+def saved_model_config(model_config: dict[str, Any], state_dict: Mapping[str, Any]) -> dict[str, Any]:
+    """A checkpoint's ``model_config`` with the names of earlier versions brought up to date.
+
+    Before ``cphc`` meant the paper's CPHC, the attention design (now ``cphc-attn``) was
+    saved as ``cphc``. Its weights are recognisable: only it has
+    ``compression.branches.*.attn`` keys, so such a checkpoint is read as ``cphc-attn``
+    and loads unchanged. Returns a new dict; anything else is returned as given.
+    """
+    out = dict(model_config)
+    if out.get("compression") == "cphc" and any(
+        k.startswith("compression.branches.") and ".attn." in k for k in state_dict
+    ):
+        out["compression"] = "cphc-attn"
+    return out
 
 
 PARTS = ("encoder", "compression", "rnn", "heads")
