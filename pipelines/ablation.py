@@ -98,8 +98,13 @@ def _collect(sweep_dir: Path) -> dict[str, dict[int, dict[str, dict[str, Any]]]]
 def run_ablation(space_path: str | Path, seeds: list[int] | None = None, tracking_uri: str | None = None,
                  storage: str | Path = "runs/sweeps", experiment: str | None = None, name: str | None = None,
                  out: str | Path | None = None, address: str | None = None, overrides: list[str] = (),
-                 num_cpus: int | None = None) -> AblationResult:
-    """Run the ablation grid as one Tune run and write the report (see the module docstring)."""
+                 num_cpus: int | None = None, register: bool = False,
+                 model_name: str | None = None) -> AblationResult:
+    """Run the ablation grid as one Tune run and write the report (see the module docstring).
+
+    ``register``: each variant's best seed (validation objective) becomes a version of the
+    registered model ``model_name`` (default ``u2rle-<experiment>``) with the variant's name
+    as its alias (:func:`pipelines.model_registry.register_variants`)."""
     from ray import tune
 
     from pipelines.sweep import run_sweep
@@ -121,7 +126,8 @@ def run_ablation(space_path: str | Path, seeds: list[int] | None = None, trackin
     sweep = run_sweep(space_path, tracking_uri=tracking_uri, storage=storage, experiment=experiment, name=name,
                       address=address, overrides=[*overrides, "test=true"], num_cpus=num_cpus, evaluate_test=False,
                       role="ablation", param_space=param_space, variants=variants,
-                      num_samples=1)  # the grid is the whole experiment: each (variant, seed) once
+                      num_samples=1,  # the grid is the whole experiment: each (variant, seed) once
+                      register_model=False)
     sweep_dir = storage / sweep.name
     runs = _collect(sweep_dir)
     paper = load_paper_tables()
@@ -159,4 +165,8 @@ def run_ablation(space_path: str | Path, seeds: list[int] | None = None, trackin
     tracker.log_artifacts(sweep.parent_run_id, [report, out_dir / "ablation.png", out_dir / "ablation.json"],
                           "report")
     tracker.log_metrics(sweep.parent_run_id, {"cache/stage_trainings": stage_trainings, "cache/trials": n_trials})
+    if register:
+        from pipelines.model_registry import register_variants
+
+        register_variants(tracking_uri, sweep.experiment, sweep.parent_run_id, sweep_dir, space.search.mode, model_name)
     return AblationResult(sweep.name, report, tables, runs, stage_trainings, n_trials, sweep.parent_run_id)

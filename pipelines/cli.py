@@ -29,6 +29,10 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                    help="override a trial setting, e.g. --set refine.loss.nu=3 (repeatable)")
 
 
+def _add_model_name(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model-name", help="registered model name (default: u2rle-<experiment>)")
+
+
 def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("trial", help="run one trial in-process (no Ray), logged to MLflow",
                        description="Debug one trial locally: both stages, merge search, validation metrics. "
@@ -41,6 +45,8 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
                    help="sampled keys at the space's paper starting point, or only the fixed settings")
     p.add_argument("--no-cache", action="store_true", help="train both stages afresh in the trial folder")
     p.add_argument("--progress", action="store_true", help="show training progress bars")
+    p.add_argument("--register", action="store_true", help="also log the trial as an MLflow model and register it")
+    _add_model_name(p)
     p.set_defaults(func=_cmd_trial)
 
     p = sub.add_parser("sweep", help="hyper-parameter sweep on Ray Tune + Optuna, tracked in MLflow",
@@ -55,6 +61,9 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--num-samples", type=int, help="override search.num_samples")
     p.add_argument("--num-cpus", type=int, help="CPUs for a local Ray instance")
     p.add_argument("--no-test", action="store_true", help="skip the best trial's test-split evaluation")
+    p.add_argument("--no-register", action="store_true",
+                   help="do not register the best trial as an MLflow model (alias champion)")
+    _add_model_name(p)
     p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("ablate", help="the paper's ablations over seeds, with report.md",
@@ -67,6 +76,9 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, help="report folder (default: <storage>/<name>/report)")
     p.add_argument("--address", help="connect to an existing Ray cluster")
     p.add_argument("--num-cpus", type=int)
+    p.add_argument("--register", action="store_true",
+                   help="register each variant's best seed as a model version, aliased by the variant's name")
+    _add_model_name(p)
     p.set_defaults(func=_cmd_ablate)
 
     p = sub.add_parser("report", help="a self-contained HTML/Markdown comparison of an experiment's runs",
@@ -90,9 +102,12 @@ def _cmd_trial(args: argparse.Namespace) -> int:
 
     res = run_local_trial(args.space, overrides=args.overrides, tracking_uri=args.tracking_uri,
                           experiment=args.experiment, storage=args.storage, name=args.name,
-                          point=args.point, use_cache=not args.no_cache, progress=args.progress)
+                          point=args.point, use_cache=not args.no_cache, progress=args.progress,
+                          register=args.register, model_name=args.model_name)
     m = res.metrics
     print(f"trial folder: {res.workdir}")
+    if args.register:
+        print(f"model: {json.loads((res.workdir / 'model.json').read_text())['uri']}")
     print(f"merge policy: {res.policy.to_dict()}")
     for row in ("initial", "refine", "merged"):
         r = res.rows[row]
@@ -116,7 +131,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         space = Path(json.loads(saved.read_text())["space_path"])
     res = run_sweep(space, tracking_uri=args.tracking_uri, storage=args.storage, experiment=args.experiment,
                     name=args.name, address=args.address, resume=args.resume, overrides=args.overrides,
-                    num_samples=args.num_samples, num_cpus=args.num_cpus, evaluate_test=not args.no_test)
+                    num_samples=args.num_samples, num_cpus=args.num_cpus, evaluate_test=not args.no_test,
+                    register_model=not args.no_register, model_name=args.model_name)
     print(f"sweep {res.name}: {res.n_trials} trials ({res.n_errored} failed), "
           f"{res.stage_trainings} stage trainings, {res.wall_s:.0f} s")
     print(f"best trial: {res.best_trial_id}, policy {res.best_policy}")
@@ -127,6 +143,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         print(f"  test depth_err_mean {res.test_metrics.get('test/depth_err_mean')}, "
               f"test iou2d {res.test_metrics.get('test/iou2d')}")
     print(f"MLflow experiment {res.experiment!r}, parent run {res.parent_run_id}")
+    if res.model_uri:
+        print(f"model: {res.model_uri} (alias champion: {res.model_uri.rsplit('/', 1)[0]}@champion)")
+    elif res.best_trial_id and not args.no_register:
+        print("model: not registered (see the log and the parent run's tag u2rle.model_error)", file=sys.stderr)
     return 0
 
 
@@ -136,7 +156,8 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else None
     res = run_ablation(args.space, seeds=seeds, tracking_uri=args.tracking_uri, storage=args.storage,
                        experiment=args.experiment, name=args.name, out=args.out, address=args.address,
-                       overrides=args.overrides, num_cpus=args.num_cpus)
+                       overrides=args.overrides, num_cpus=args.num_cpus, register=args.register,
+                       model_name=args.model_name)
     print(res.report_path.read_text())
     print(f"report: {res.report_path}")
     return 0

@@ -15,10 +15,13 @@ __all__ = ["run_local_trial"]
 
 def run_local_trial(space_path: str | Path, overrides: list[str] = (), tracking_uri: str | None = None,
                     experiment: str | None = None, storage: str | Path = "runs", name: str | None = None,
-                    point: str = "paper", use_cache: bool = True, progress: bool = False) -> TrialResult:
+                    point: str = "paper", use_cache: bool = True, progress: bool = False,
+                    register: bool = False, model_name: str | None = None) -> TrialResult:
     """Run the space's trial (at its paper starting point, or its fixed settings) with
     ``key=value`` overrides; returns the trial's result. The MLflow run ends FAILED if
-    the trial raises (and the exception propagates)."""
+    the trial raises (and the exception propagates). ``register``: also log the trial as an
+    MLflow model registered as ``model_name`` (default ``u2rle-<experiment>``); its
+    version is in ``<trial folder>/model.json`` (:mod:`pipelines.model_registry`)."""
     space = load_space(space_path)
     params = {}
     if point == "paper":
@@ -47,5 +50,9 @@ def run_local_trial(space_path: str | Path, overrides: list[str] = (), tracking_
         tracker.end_run(run_id, "FAILED")
         raise
     tracker.log_artifacts(run_id, res.artifacts + [str(workdir / "trial.json"), str(workdir / "result.json")])
+    if register:
+        from pipelines.model_registry import register_run_model
+
+        register_run_model(tracker.uri, workdir, run_id, tracker.experiment, model_name)
     tracker.end_run(run_id, "FINISHED")
     return res

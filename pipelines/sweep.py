@@ -62,6 +62,7 @@ class SweepResult:
     n_errored: int
     stage_trainings: int
     wall_s: float
+    model_uri: str | None = None  # models:/NAME/VERSION of the best trial (alias champion)
 
 
 # --------------------------------------------------------------------------------------
@@ -340,6 +341,8 @@ def run_sweep(
     extra_tags: dict[str, str] | None = None,
     param_space: dict[str, Any] | None = None,
     variants: dict[str, dict[str, Any]] | None = None,
+    register_model: bool = True,
+    model_name: str | None = None,
 ) -> SweepResult:
     """Run (or resume) a sweep; see the module docstring and ``u2rle sweep --help``."""
     import ray
@@ -444,8 +447,13 @@ def run_sweep(
             trial_dir = sweep_dir / "trials" / best_trial_id
             tracker.log_artifacts(parent_id, [trial_dir / "policy_search.json", trial_dir / "policy_heatmap.png",
                                               trial_dir / "depth_error.png", trial_dir / "table.md"], "best_trial")
+        model_uri = None
+        if best_trial_id and register_model:  # the best trial as a registered model, alias champion
+            from pipelines.model_registry import register_sweep_best
+
+            model_uri = register_sweep_best(tracking_uri, experiment, parent_id, sweep_dir, best_trial_id, model_name)
         stage_trainings = len(list((sweep_dir / "cache" / "stages").glob("*/DONE")))
-        summary = {"name": name, "experiment": experiment, "best_trial_id": best_trial_id,
+        summary = {"name": name, "experiment": experiment, "best_trial_id": best_trial_id, "model_uri": model_uri,
                    "best_policy": best_policy, "best_metrics": best_metrics, "test_metrics": test_metrics,
                    "n_trials": len(grid), "n_errored": n_errored, "stage_trainings": stage_trainings,
                    "wall_s": time.perf_counter() - t0}
@@ -455,7 +463,7 @@ def run_sweep(
         tracker.log_artifacts(parent_id, [sweep_dir / "summary.json"])
         tracker.end_run(parent_id, "FINISHED")
         return SweepResult(name, storage, experiment, parent_id, best_trial_id, best_metrics, best_policy,
-                           test_metrics, len(grid), n_errored, stage_trainings, summary["wall_s"])
+                           test_metrics, len(grid), n_errored, stage_trainings, summary["wall_s"], model_uri)
     except BaseException:
         try:
             if "parent_id" in locals():

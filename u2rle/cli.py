@@ -5,6 +5,7 @@
                    --compression cphc --epochs 20 --batch-size 8 --out runs/initial
     u2rle evaluate --initial runs/initial/best.pt --refine runs/refine/best.pt --data SPEC --split test
     u2rle predict  IMAGE... --initial CKPT [--refine CKPT] --out DIR [--camera-height 1.6]
+    u2rle predict  IMAGE... --model models:/u2rle-debug@champion --out DIR
     u2rle trial    --space search_spaces/debug.yaml [--set key=value] [--tracking-uri URI]
     u2rle sweep    --space search_spaces/debug.yaml [--tracking-uri URI] [--storage DIR] [--address ADDR]
     u2rle ablate   --space search_spaces/ablation.yaml [--seeds 0,1,2] --out DIR
@@ -168,11 +169,16 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("predict", help="floor polygon and area of your panoramas",
                        description="Predict the layout of 2:1 panoramas (JPEG/PNG).")
     p.add_argument("images", nargs="+", type=Path)
-    p.add_argument("--initial", type=Path, required=True, help="initial-stage checkpoint")
+    p.add_argument("--model", metavar="URI", help="a packaged model instead of --initial/--refine: "
+                   "models:/NAME@ALIAS, models:/NAME/VERSION, runs:/RUN_ID/model or a local model folder")
+    p.add_argument("--tracking-uri", help="MLflow store that resolves models:/ and runs:/ URIs "
+                   "(default: $MLFLOW_TRACKING_URI, else sqlite:///runs/sweeps/mlflow.db)")
+    p.add_argument("--initial", type=Path, help="initial-stage checkpoint (unless --model)")
     p.add_argument("--refine", type=Path, help="refinement-stage checkpoint (two-stage when given)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--camera-height", type=float, default=1.6, help="metres (a single image has no scale)")
-    p.add_argument("--policy", type=Path, help="merge policy JSON (e.g. a sweep's best policy)")
+    p.add_argument("--policy", type=Path, help="merge policy JSON (e.g. a sweep's best policy; with --model it "
+                   "replaces the model's own)")
     p.add_argument("--gt", type=Path, help="ground-truth label (.txt corners or .json) or a folder of them")
     p.add_argument("--width", type=int, help="model input width (default: the training width)")
     p.add_argument("--precision", choices=["fp32", "bf16", "fp16"], default="fp32")
@@ -186,9 +192,17 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
 def _cmd_predict(args: argparse.Namespace) -> int:
     from u2rle.predict import Predictor, load_policy, predict_files
 
-    predictor = Predictor(args.initial, args.refine, load_policy(args.policy), width=args.width, device=args.device,
-                          precision=args.precision, channels_last=args.channels_last,
-                          always_refine=args.always_refine)
+    options = {"width": args.width, "device": args.device, "precision": args.precision,
+               "channels_last": args.channels_last, "always_refine": args.always_refine}
+    if args.model is not None:
+        if args.initial is not None or args.refine is not None:
+            raise ValueError("give either --model or --initial/--refine, not both")
+        predictor = _model_predictor(args.model, args.tracking_uri, load_policy(args.policy) if args.policy else None,
+                                     options)
+    elif args.initial is None:
+        raise ValueError("give --initial CKPT [--refine CKPT] or --model URI")
+    else:
+        predictor = Predictor(args.initial, args.refine, load_policy(args.policy), **options)
     status = predict_files(predictor, args.images, args.out, args.camera_height, args.gt)
     failed = {k: v for k, v in status.items() if v != "ok"}
     for image, msg in failed.items():
@@ -196,6 +210,22 @@ def _cmd_predict(args: argparse.Namespace) -> int:
               file=sys.stderr)
     print(f"{len(status) - len(failed)}/{len(status)} panoramas written to {args.out}")
     return 1 if failed else 0
+
+
+def _model_predictor(uri: str, tracking_uri: str | None, policy, options: dict):
+    """A Predictor from a packaged model: a local folder directly, a ``models:/`` or
+    ``runs:/`` URI fetched through MLflow (imported here only, from the pipelines)."""
+    import tempfile
+
+    from u2rle.model_package import load_predictor
+
+    options = {k: v for k, v in options.items() if v is not None}
+    if not uri.startswith(("models:/", "runs:/")):
+        return load_predictor(uri, policy, **options)
+    from pipelines.model_registry import resolve_model
+
+    with tempfile.TemporaryDirectory(prefix="u2rle-model-") as tmp:
+        return load_predictor(resolve_model(uri, tracking_uri, tmp), policy, **options)
 
 
 # --------------------------------------------------------------------------------------

@@ -17,7 +17,7 @@ import numpy as np
 
 from u2rle import geometry
 
-__all__ = ["LayoutSample", "read_panorama", "resize_panorama", "check_width"]
+__all__ = ["LayoutSample", "read_panorama", "decode_panorama", "resize_panorama", "check_width"]
 
 
 def check_width(width: int) -> int:
@@ -36,15 +36,24 @@ def read_panorama(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such image file")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    return _panorama_rgb(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), str(path))
+
+
+def decode_panorama(data: bytes, where: str = "image") -> np.ndarray:
+    """:func:`read_panorama` of encoded image bytes (JPEG/PNG...); errors name ``where``."""
+    buf = np.frombuffer(data, np.uint8)
+    return _panorama_rgb(cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None, where)
+
+
+def _panorama_rgb(img: np.ndarray | None, where: str) -> np.ndarray:
     if img is None or img.size == 0:
-        raise ValueError(f"{path}: not a readable image (corrupt or unsupported format)")
+        raise ValueError(f"{where}: not a readable image (corrupt or unsupported format)")
     if img.dtype == np.uint16:
         img = (img.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
     elif img.dtype in (np.float32, np.float64):
         img = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
     elif img.dtype != np.uint8:
-        raise ValueError(f"{path}: unsupported pixel type {img.dtype}")
+        raise ValueError(f"{where}: unsupported pixel type {img.dtype}")
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     elif img.shape[2] == 1:
@@ -55,7 +64,7 @@ def read_panorama(path: str | Path) -> np.ndarray:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     h, w = img.shape[:2]
     if w != 2 * h:
-        raise ValueError(f"{path}: not an equirectangular panorama: {w}x{h} is not 2:1")
+        raise ValueError(f"{where}: not an equirectangular panorama: {w}x{h} is not 2:1")
     return img
 
 

@@ -1,0 +1,254 @@
+"""The sweep's best trial as an MLflow model: registered with alias champion, served by a
+real ``mlflow models serve`` process on 127.0.0.1, and answering a real ZInD panorama with
+the polygon ``u2rle predict`` gives (through ``--model`` and through the raw checkpoints)."""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from u2rle.cli import main
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = {
+    "data": "synthetic:n=6,seed=11,val_size=3,test_size=3",
+    "width": 128,
+    "model": {"backbone": "resnet18", "compression": "cphc", "rnn_hidden": 32, "rnn_layers": 1},
+    "optim": {"epochs": 1, "batch_size": 3},
+    "workers": 0,
+}
+SERVE_START_TIMEOUT_S = 180
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    """A two-trial sweep (grid over the uncertainty threshold; one pair of stages trained)."""
+    from pipelines.sweep import run_sweep
+
+    root = tmp_path_factory.mktemp("served")
+    space = root / "served.yaml"
+    space.write_text(yaml.safe_dump({"trial": {"shared": TINY, "overlays": 0},
+                                     "space": {"merge.u_threshold": {"grid": [0.0, 0.3]}},
+                                     "search": {"searcher": "grid", "num_samples": 1, "max_concurrent": 2},
+                                     "resources": {"cpu": 1}}))
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    res = run_sweep(space, tracking_uri=uri, storage=root / "sweeps", num_cpus=2, evaluate_test=False)
+    assert res.best_trial_id is not None
+    return {"root": root, "uri": uri, "res": res, "space": space,
+            "trial_dir": root / "sweeps" / res.name / "trials" / res.best_trial_id}
+
+
+def _client(uri: str):
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=uri, registry_uri=uri)
+
+
+def test_sweep_registers_the_best_trial_as_champion(sweep, tmp_path):
+    from pipelines.model_registry import resolve_model
+    from u2rle.model_package import read_package
+    from u2rle.runtime import code_revision
+
+    res, client = sweep["res"], _client(sweep["uri"])
+    version = client.get_model_version_by_alias("u2rle-served", "champion")
+    assert res.model_uri == f"models:/u2rle-served/{version.version}"
+    parent = client.get_run(res.parent_run_id)
+    assert parent.data.tags["u2rle.model_uri"] == res.model_uri
+    assert parent.info.status == "FINISHED"
+    # the version comes from the best trial's own run, and says which code made it
+    source = client.get_run(version.run_id)
+    assert source.data.tags["u2rle.trial_id"] == res.best_trial_id
+    assert source.data.tags["mlflow.parentRunId"] == res.parent_run_id
+    assert version.tags["u2rle.code_revision"] == code_revision()
+    assert json.loads((sweep["root"] / "sweeps" / res.name / "summary.json").read_text())["model_uri"] == res.model_uri
+
+    folder = resolve_model("models:/u2rle-served@champion", sweep["uri"], tmp_path / "dl")
+    pkg = read_package(folder)
+    result = json.loads((sweep["trial_dir"] / "result.json").read_text())
+    assert pkg.meta["policy"] == result["policy"] == res.best_policy
+    assert pkg.meta["code_revision"] == code_revision() and pkg.meta["u2rle_version"] == "0.1.0"
+    for stage in ("initial", "refine"):  # the trial's own checkpoints, byte for byte
+        assert _sha256(pkg.weights(stage)) == _sha256(result["stages"][stage])
+        assert pkg.meta["stages"][stage]["config"]["stage"] == stage
+        assert pkg.meta["stages"][stage]["config"]["width"] == 128
+    mlmodel = yaml.safe_load((folder / "MLmodel").read_text())
+    inputs = json.loads(mlmodel["signature"]["inputs"])
+    assert [(c["name"], c["type"], c["required"]) for c in inputs] == [("image", "string", True),
+                                                                       ("camera_height_m", "double", False)]
+    assert "polygon_m" in {c["name"] for c in json.loads(mlmodel["signature"]["outputs"])}
+    assert (folder / "input_example.json").is_file()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def _served(model_uri: str, tracking_uri: str, log_path: Path):
+    """``mlflow models serve`` in its own process group; yields (url, start-up seconds)."""
+    port = _free_port()
+    bindir = str(Path(sys.executable).parent)
+    env = dict(os.environ, MLFLOW_TRACKING_URI=tracking_uri, MLFLOW_DISABLE_TELEMETRY="true",
+               PATH=bindir + os.pathsep + os.environ.get("PATH", ""),
+               PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), U2RLE_DEVICE="cpu")
+    cmd = [sys.executable, "-m", "mlflow", "models", "serve", "-m", model_uri, "--env-manager", "local",
+           "--host", "127.0.0.1", "--port", str(port)]
+    t0 = time.perf_counter()
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        while True:
+            if proc.poll() is not None:
+                raise AssertionError(f"mlflow models serve exited with {proc.returncode}:\n"
+                                     f"{log_path.read_text()[-3000:]}")
+            if time.perf_counter() - t0 > SERVE_START_TIMEOUT_S:
+                raise AssertionError(f"no answer on {url}/ping after {SERVE_START_TIMEOUT_S} s:\n"
+                                     f"{log_path.read_text()[-3000:]}")
+            try:
+                with urllib.request.urlopen(url + "/ping", timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                time.sleep(0.25)
+        yield url, time.perf_counter() - t0
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+
+
+def _post(url: str, rows: list[list]) -> tuple[int, dict, float]:
+    body = json.dumps({"dataframe_split": {"columns": ["image", "camera_height_m"], "data": rows}}).encode()
+    req = urllib.request.Request(url + "/invocations", data=body, headers={"Content-Type": "application/json"})
+    t0 = time.perf_counter()
+    try:
+        with urllib.request.urlopen(req, timeout=120) as r:
+            return r.status, json.loads(r.read()), time.perf_counter() - t0
+    except urllib.error.HTTPError as exc:
+        return exc.code, json.loads(exc.read()), time.perf_counter() - t0
+
+
+def test_served_model_answers_a_real_panorama_like_predict(sweep, zind_root, tmp_path):
+    image = sorted((zind_root / "000" / "panos").glob("*.jpg"))[0]
+    b64 = base64.b64encode(image.read_bytes()).decode("ascii")
+    with _served("models:/u2rle-served@champion", sweep["uri"], tmp_path / "serve.log") as (url, startup_s):
+        status, answer, first_s = _post(url, [[b64, 1.5], [b64, None]])
+        assert status == 200, answer
+        status, _, second_s = _post(url, [[b64, 1.5]])
+        bad_status, bad, _ = _post(url, [[b64, 1.5], ["not base64!", 1.5]])
+    print(f"serve start-up {startup_s:.1f} s; 2-row request {first_s:.2f} s, 1-row request {second_s:.2f} s")
+    assert bad_status == 400 and "row 1: image is not base64" in bad["message"]
+    served, default_height = answer["predictions"]
+    assert served["camera_height_m"] == 1.5 and default_height["camera_height_m"] == 1.6
+
+    # u2rle predict with the registered model, and with the trial's raw checkpoints and policy
+    result = json.loads((sweep["trial_dir"] / "result.json").read_text())
+    policy = tmp_path / "policy.json"
+    policy.write_text(json.dumps(result["policy"]))
+    outs = {}
+    for how, args in (("model", ["--model", "models:/u2rle-served@champion", "--tracking-uri", sweep["uri"]]),
+                      ("checkpoints", ["--initial", result["stages"]["initial"], "--refine",
+                                       result["stages"]["refine"], "--policy", str(policy)])):
+        assert main(["predict", str(image), "--out", str(tmp_path / how), "--camera-height", "1.5",
+                     "--device", "cpu", *args]) == 0
+        outs[how] = json.loads((tmp_path / how / f"{image.stem}.json").read_text())
+    for local in outs.values():
+        assert len(served["polygon_m"]) == len(local["polygon_m"]) == 128
+        np.testing.assert_allclose(np.array(served["polygon_m"]), np.array(local["polygon_m"]), rtol=0, atol=1e-6)
+        assert served["area_m2"] == pytest.approx(local["area_m2"], abs=1e-6)
+        assert served["policy"] == local["policy"] == result["policy"]
+        assert set(served) == set(local) - {"image"}  # the same fields as predict's JSON
+    # the row without a height used 1.6 m: where both rows took their boundary from the same
+    # stage, the boundary is the same, so the distances scale by 1.6 / 1.5 (below the 50 m cap)
+    d15, d16 = np.array(served["depth_m"], float), np.array(default_height["depth_m"], float)
+    same = (np.array(served["merged"]) == np.array(default_height["merged"])) & (d16 < 49)
+    assert same.sum() > 10
+    np.testing.assert_allclose(d16[same] / d15[same], 1.6 / 1.5, rtol=2e-3)
+
+
+def test_trial_register_and_a_local_model_folder(sweep, zind_root, tmp_path):
+    """``u2rle trial --register`` logs a version; ``predict --model FOLDER`` reads it without MLflow."""
+    from pipelines.model_registry import resolve_model
+
+    storage = sweep["root"] / "sweeps" / sweep["res"].name  # its stage cache: no training here
+    rc = main(["trial", "--space", str(sweep["space"]), "--storage", str(storage), "--tracking-uri", sweep["uri"],
+               "--register", "--model-name", "u2rle-served-trial", "--name", "t1", "--point", "fixed"])
+    assert rc == 0
+    record = json.loads((storage / "trials" / "t1" / "model.json").read_text())
+    assert record["uri"] == "models:/u2rle-served-trial/1"
+    client = _client(sweep["uri"])
+    run = client.get_run(record["run_id"])
+    assert run.data.tags["u2rle.model_uri"] == record["uri"] and run.info.status == "FINISHED"
+    folder = resolve_model(f"runs:/{record['run_id']}/model", sweep["uri"], tmp_path / "dl")
+    image = sorted((zind_root / "000" / "panos").glob("*.jpg"))[0]
+    assert main(["predict", str(image), "--model", str(folder), "--out", str(tmp_path / "o"), "--device", "cpu"]) == 0
+    local = json.loads((tmp_path / "o" / f"{image.stem}.json").read_text())
+    assert local["width"] == 128 and local["policy"] == json.loads(
+        (storage / "trials" / "t1" / "result.json").read_text())["policy"]
+    # --model excludes --initial
+    assert main(["predict", str(image), "--model", str(folder), "--initial", str(folder / "x.pt"),
+                 "--out", str(tmp_path / "o2")]) == 2
+
+
+def test_model_folder_from_another_revision(sweep, tmp_path, caplog):
+    """Another revision's folder loads when its weights fit (a warning names both revisions),
+    and fails naming the revision when they do not; tampered weights are refused."""
+    from pipelines.model_registry import resolve_model
+    from u2rle.model_package import PACKAGE_JSON, load_predictor, read_package
+
+    folder = resolve_model("models:/u2rle-served@champion", sweep["uri"], tmp_path / "dl")
+    pkg = read_package(folder)
+    meta = dict(pkg.meta, code_revision="0123abcd")
+    (pkg.root / PACKAGE_JSON).write_text(json.dumps(meta))
+    with caplog.at_level("WARNING", logger="u2rle.model_package"):
+        assert load_predictor(folder, device="cpu").width == 128
+    assert "0123abcd" in caplog.text
+
+    # an architecture this code does not build: a weight missing from the checkpoint
+    ckpt = torch.load(pkg.weights("refine"), weights_only=True)
+    ckpt["state_dict"].pop(sorted(ckpt["state_dict"])[0])
+    torch.save(ckpt, pkg.weights("refine"))
+    meta["stages"]["refine"]["sha256"] = _sha256(pkg.weights("refine"))
+    (pkg.root / PACKAGE_JSON).write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="cannot load this model") as err:
+        load_predictor(folder, device="cpu")
+    assert "0123abcd" in str(err.value) and "weights do not match" in str(err.value)
+
+    # a newer folder format; replaced weights
+    (pkg.root / PACKAGE_JSON).write_text(json.dumps(dict(meta, format=99)))
+    with pytest.raises(ValueError, match="format 99 is newer.*revision 0123abcd"):
+        read_package(folder)
+    (pkg.root / PACKAGE_JSON).write_text(json.dumps(meta))
+    shutil.copyfile(pkg.weights("initial"), pkg.weights("refine"))
+    with pytest.raises(ValueError, match="SHA-256 differs"):
+        read_package(folder)
