@@ -36,8 +36,9 @@ if [ -x "$PY" ] && [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ] \
    && "$PY" -c "import sys, u2rle, pathlib; sys.exit(pathlib.Path(u2rle.__file__).resolve().parent.parent != pathlib.Path(sys.argv[1]).resolve())" "$ROOT" 2>/dev/null; then
   echo "setup_env: $VENV is up to date" >&2
 else
-  if [ -x "$PY" ] && "$PY" -c "import torch" 2>/dev/null; then
-    echo "setup_env: keeping the installed torch ($("$PY" -c 'import torch; print(torch.__version__)'))" >&2
+  # an installed torch (e.g. a CUDA build installed on purpose) is kept; found without importing it
+  if [ -x "$PY" ] && torch_version="$("$PY" -c "from importlib.metadata import version; print(version('torch'))" 2>/dev/null)"; then
+    echo "setup_env: keeping the installed torch ($torch_version)" >&2
   else
     run "$PY" -m pip install "$TORCH"
   fi
