@@ -263,11 +263,8 @@ def log_trial_model(trial_dir: str | Path, tracking_uri: str, run_id: str, name:
         experiment_id = client.get_run(run_id).info.experiment_id
         with tempfile.TemporaryDirectory(prefix="u2rle-model-") as tmp, _mlflow_uris(tracking_uri, experiment_id):
             pkg = package_trial(trial_dir, Path(tmp) / "u2rle", {"run_id": run_id, **(tags or {})})
-            # the signature came from running the packaged model on the input example
-            # (_pyfunc_kwargs): MLflow's own second run of it is skipped
             info = Model.log(None, mlflow.pyfunc, name=MODEL_NAME_IN_RUN, run_id=run_id, registered_model_name=name,
-                             await_registration_for=60, validate_serving_input=False,
-                             **_pyfunc_kwargs(pkg, Path(tmp)))
+                             await_registration_for=60, **_pyfunc_kwargs(pkg, Path(tmp)))
             revision = json.loads((pkg / "u2rle_model.json").read_text())["code_revision"]
         model_id = info.model_id
         logged = client.get_logged_model(model_id)

@@ -252,3 +252,29 @@ def test_model_folder_from_another_revision(sweep, tmp_path, caplog):
     shutil.copyfile(pkg.weights("initial"), pkg.weights("refine"))
     with pytest.raises(ValueError, match="SHA-256 differs"):
         read_package(folder)
+
+
+def test_ablation_registers_each_variants_best_seed(sweep, tmp_path):
+    """``u2rle ablate --register``: per variant the seed with the best validation objective,
+    aliased by the variant's name, the parent run tagged per variant."""
+    from pipelines.model_registry import register_variants
+    from pipelines.tracking import Tracker
+
+    tracker = Tracker(sweep["uri"], "served-ablation")
+    parent = tracker.start_run("abl", {"u2rle.role": "ablation"})
+    runs = {}
+    for (variant, seed), objective in {("base", 0): 0.5, ("base", 1): 0.4, ("hcm", 0): 0.3, ("hcm", 1): 0.9}.items():
+        trial = tmp_path / "abl" / "trials" / f"{variant}_{seed}"
+        shutil.copytree(sweep["trial_dir"], trial)
+        result = json.loads((trial / "result.json").read_text())
+        result["metrics"]["objective"] = objective
+        (trial / "result.json").write_text(json.dumps(result))
+        (trial / "params.json").write_text(json.dumps({"_variant": variant, "_seed": seed}))
+        runs[trial.name] = tracker.start_run(trial.name, {"u2rle.trial_id": trial.name}, parent_id=parent)
+    refs = register_variants(sweep["uri"], "served-ablation", parent, tmp_path / "abl", "min", "u2rle-abl")
+    assert {v: r.run_id for v, r in refs.items()} == {"base": runs["base_1"], "hcm": runs["hcm_0"]}
+    client = _client(sweep["uri"])
+    for variant, ref in refs.items():
+        version = client.get_model_version_by_alias("u2rle-abl", variant)
+        assert version.run_id == ref.run_id and version.tags["u2rle.variant"] == variant
+        assert client.get_run(parent).data.tags[f"u2rle.model_uri.{variant}"] == ref.uri
