@@ -189,13 +189,15 @@ def _signature(predictor, example_frame):
 
 
 def _requirements() -> list[str]:
-    """What the model needs beside the u2rle package itself (pinned to what packaged it)."""
+    """What the model needs beside the u2rle package itself, which it does not carry (serve
+    it with ``--env-manager local`` where u2rle is installed): the versions that packaged it,
+    without local labels (``2.13.0+cpu`` -> ``2.13.0``)."""
     from importlib.metadata import PackageNotFoundError, version
 
     out = []
     for dist in ("torch", "numpy", "opencv-python-headless", "shapely", "mlflow", "pandas", "pyyaml"):
         try:
-            out.append(f"{dist}=={version(dist)}")
+            out.append(f"{dist}=={version(dist).split('+')[0]}")
         except PackageNotFoundError:
             continue
     return out
