@@ -4,7 +4,7 @@
     u2rle train    --stage initial --data synthetic:n=2000,seed=0 --width 512 --backbone resnet50 \\
                    --compression cphc --epochs 20 --batch-size 8 --out runs/initial
     u2rle evaluate --initial runs/initial/best.pt --refine runs/refine/best.pt --data SPEC --split test
-    u2rle predict  IMAGE... --initial CKPT [--refine CKPT] --out DIR [--camera-height 1.6]
+    u2rle predict  IMAGE... --initial CKPT [--refine CKPT] --out DIR [--camera-height 1.6] [--export geojson,glb,obj]
     u2rle trial    --space search_spaces/debug.yaml [--set key=value] [--tracking-uri URI]
     u2rle sweep    --space search_spaces/debug.yaml [--tracking-uri URI] [--storage DIR] [--address ADDR]
     u2rle ablate   --space search_spaces/ablation.yaml [--seeds 0,1,2] --out DIR
@@ -180,16 +180,27 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="auto")
     p.add_argument("--always-refine", action="store_true",
                    help="run the refinement stage even where no column would be merged (same result, slower)")
+    p.add_argument("--manhattan", action="store_true",
+                   help="floor plan: snap the walls that are near common right-angle axes (others keep their angle)")
+    p.add_argument("--export", default="", metavar="FORMATS",
+                   help="also write these, comma-separated: geojson (floor plan), glb and obj (textured 3D room)")
     p.set_defaults(func=_cmd_predict)
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
+    from u2rle.export import check_formats
     from u2rle.predict import Predictor, load_policy, predict_files
 
+    try:
+        export = check_formats(args.export)
+    except ValueError as exc:
+        print(f"u2rle predict: --export: {exc}", file=sys.stderr)
+        return 2
     predictor = Predictor(args.initial, args.refine, load_policy(args.policy), width=args.width, device=args.device,
                           precision=args.precision, channels_last=args.channels_last,
                           always_refine=args.always_refine)
-    status = predict_files(predictor, args.images, args.out, args.camera_height, args.gt)
+    status = predict_files(predictor, args.images, args.out, args.camera_height, args.gt,
+                           manhattan=args.manhattan, export=export)
     failed = {k: v for k, v in status.items() if v != "ok"}
     for image, msg in failed.items():
         print(f"u2rle predict: {image}: {msg}" if not msg.startswith(image) else f"u2rle predict: {msg}",

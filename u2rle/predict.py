@@ -8,7 +8,11 @@ uncertainty, merged columns, floor polygon, area, heights, the merge policy),
 ``NAME_overlay.png`` (the panorama with the floor and ceiling boundaries; uncertain
 columns marked in red ticks at the bottom, merged columns in orange) and
 ``NAME_topdown.png`` (the floor polygon from above on a metre grid, with the ground
-truth when ``--gt`` gives a label). A single panorama has no scale: distances assume the
+truth when ``--gt`` gives a label). The JSON's ``"floor_plan"`` is the simplified floor
+plan of :mod:`u2rle.floorplan` (corners, walls, area, perimeter, heights; ``--manhattan``
+snaps the walls that are near right angles); ``--export geojson,glb,obj`` also writes
+``NAME.geojson``, ``NAME.glb`` and ``NAME.obj`` (+ ``NAME.mtl``, ``NAME_texture.png``), see
+:mod:`u2rle.export`. A single panorama has no scale: distances assume the
 camera height given (default 1.6 m). Without ``--refine`` the initial stage alone is used.
 An image that cannot be read or is not 2:1 is reported and skipped; the exit code is 1
 when any image failed.
@@ -29,8 +33,10 @@ import shapely
 import torch
 
 from u2rle import geometry
+from u2rle.floorplan import FloorPlan, floor_plan
 from u2rle.data.horizonnet import corners_to_layout, read_label_cor
 from u2rle.data.sample import read_panorama, resize_panorama
+from u2rle.export import check_formats, write_exports
 from u2rle.inference import forward_images
 from u2rle.merge import MergePolicy, PolicySearchResult, uncertainty_m
 from u2rle.metrics import MAX_DEPTH_M, estimate_ceiling_height_m, iou_2d
@@ -82,6 +88,15 @@ class LayoutPrediction:
     ceiling_height_m: float
     policy: dict[str, Any]
     stages: list[str]
+    corner: np.ndarray | None = None  # (W,) corner head, merged like the ceiling
+    floor_plan: FloorPlan | None = None  # set by predict_files; made with the defaults otherwise
+
+    def plan(self, manhattan: bool = False) -> FloorPlan:
+        """The simplified floor plan (:func:`u2rle.floorplan.floor_plan`) of this prediction."""
+        if self.floor_plan is None or self.floor_plan.manhattan != manhattan:
+            self.floor_plan = floor_plan(self.floor_lat, self.camera_height_m, corner=self.corner,
+                                         ceil_lat=self.ceil_lat, manhattan=manhattan)
+        return self.floor_plan
 
     def to_json(self) -> dict[str, Any]:
         def arr(a: np.ndarray, digits: int = 6) -> list:
@@ -103,6 +118,8 @@ class LayoutPrediction:
             "merged": [bool(v) for v in self.merged],
             "polygon_m": [[round(float(x), 4), round(float(y), 4)] for x, y in self.polygon_m],
             "polygon_simplified_m": [[round(float(x), 4), round(float(y), 4)] for x, y in self.polygon_simplified_m],
+            "corner": None if self.corner is None else arr(self.corner, 4),
+            "floor_plan": (self.floor_plan or self.plan()).to_json(),
             "conventions": "latitudes in radians, positive up; column c at longitude ((c+0.5)/W-0.5)*2pi; "
                            "floor frame: column longitude theta looks along (x, y) = (-sin theta, cos theta), metres",
         }
@@ -150,6 +167,7 @@ class Predictor:
                                                    self.channels_last).items()}
         stages = ["initial"]
         floor, ceil, depth_head = init["floor"], init["ceil"], init["depth"]
+        corner = init.get("corner")
         merged = np.zeros(self.width, bool)
         if self.refine is not None:
             # the merge decision depends on the initial stage alone: when no column would
@@ -160,6 +178,7 @@ class Predictor:
                                                           self.channels_last).items()}
                 floor, merged = self.policy.apply(init["floor"], ref["floor"], init["sigma"], camera_height_m)
                 ceil = np.where(merged, ref["ceil"], init["ceil"])
+                corner = np.where(merged, ref["corner"], init["corner"])
                 depth_head = np.where(merged, ref["depth"], init["depth"])
                 stages.append("refine")
             else:
@@ -184,6 +203,7 @@ class Predictor:
             ceiling_height_m=estimate_ceiling_height_m(floor, ceil, camera_height_m),
             policy=self.policy.to_dict() if self.refine is not None else {"mode": "initial"},
             stages=stages,
+            corner=corner,
         )
 
 
@@ -225,6 +245,10 @@ def draw_topdown(pred: LayoutPrediction, path: Path, gt_polygon: np.ndarray | No
     ax.fill(p[:, 0], p[:, 1], color="tab:green", alpha=0.2)
     ax.plot(p[:, 0], p[:, 1], color="tab:green", lw=1.5, label=f"prediction {pred.area_m2:.1f} m²")
     pts = [p]
+    if pred.floor_plan is not None:
+        f = np.vstack([pred.floor_plan.vertices_m, pred.floor_plan.vertices_m[:1]])
+        ax.plot(f[:, 0], f[:, 1], color="tab:red", lw=1, marker="o", ms=3,
+                label=f"floor plan: {pred.floor_plan.n_corners} corners, {pred.floor_plan.area_m2:.1f} m²")
     if gt_polygon is not None:
         q = np.vstack([gt_polygon, gt_polygon[:1]])
         area = abs(geometry.polygon_area(gt_polygon))
@@ -276,8 +300,14 @@ def _gt_for(gt: Path | None, image: Path, n_images: int) -> Path | None:
 
 
 def predict_files(predictor: Predictor, images: Sequence[str | Path], out_dir: str | Path,
-                  camera_height_m: float = DEFAULT_CAMERA_HEIGHT_M, gt: str | Path | None = None) -> dict[str, str]:
-    """Run on image files; returns ``{image: "ok" | error message}``; never stops on a bad image."""
+                  camera_height_m: float = DEFAULT_CAMERA_HEIGHT_M, gt: str | Path | None = None,
+                  manhattan: bool = False, export: Sequence[str] = ()) -> dict[str, str]:
+    """Run on image files; returns ``{image: "ok" | error message}``; never stops on a bad image.
+
+    ``manhattan`` snaps the floor plan's near-right-angle walls; ``export`` names the
+    files to write besides the JSON (:data:`u2rle.export.EXPORT_FORMATS`).
+    """
+    export = check_formats(export)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     gt_path = Path(gt) if gt is not None else None
@@ -287,12 +317,15 @@ def predict_files(predictor: Predictor, images: Sequence[str | Path], out_dir: s
             image = read_panorama(image_path)
             pred = predictor.predict_image(image, camera_height_m)
             name = image_path.stem
+            plan = pred.plan(manhattan)
             (out / f"{name}.json").write_text(json.dumps({"image": str(image_path), **pred.to_json()}, indent=1))
             cv2.imwrite(str(out / f"{name}_overlay.png"), cv2.cvtColor(draw_overlay(image, pred), cv2.COLOR_RGB2BGR))
             label = _gt_for(gt_path, image_path, len(images))
             # a label's pixel coordinates refer to the original image's width
             gt_poly = read_gt_polygon(label, image.shape[1], camera_height_m) if label else None
             draw_topdown(pred, out / f"{name}_topdown.png", gt_poly, title=name)
+            if export:
+                write_exports(plan, image, out, name, export)
             status[str(image_path)] = "ok"
             log.info("%s: area %.2f m², %d/%d columns merged", image_path, pred.area_m2, int(pred.merged.sum()),
                      pred.width)
