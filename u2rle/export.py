@@ -151,14 +151,103 @@ def panorama_uv(xyz: np.ndarray, camera_height_m: float) -> np.ndarray:
     return np.stack([lon / (2 * np.pi) + 0.5, 0.5 + lat / np.pi], axis=1)
 
 
-def _floor_triangles(polygon: np.ndarray) -> np.ndarray:
-    """Triangles ``(T, 3, 2)`` covering a simple polygon, each counter-clockwise."""
-    tris = shapely.constrained_delaunay_triangles(shapely.Polygon(polygon))
-    out = np.array([np.asarray(t.exterior.coords)[:3] for t in tris.geoms], dtype=np.float64)
-    ab, ac = out[:, 1] - out[:, 0], out[:, 2] - out[:, 0]
-    cw = ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0] < 0
-    out[cw] = out[cw][:, ::-1]
+def _edge_points(a: np.ndarray, b: np.ndarray, max_angle: float) -> np.ndarray:
+    """Points ``(k + 1, 2)`` along the segment ``ab`` at equal angles seen from the origin, at most
+    ``max_angle`` apart (a radial segment, seen edge-on, keeps its two ends)."""
+    cross = float(a[0] * b[1] - a[1] * b[0])
+    alpha = math.atan2(abs(cross), float(a @ b))
+    k = max(1, math.ceil(alpha / max_angle))
+    if alpha < 1e-9:
+        return np.stack([a, b])
+    phi = np.linspace(0.0, alpha, k + 1)
+    # the point seen at angle phi from a divides ab as |a| sin(phi) : |b| sin(alpha - phi)
+    ra, rb = np.linalg.norm(a) * np.sin(phi), np.linalg.norm(b) * np.sin(alpha - phi)
+    t = ra / (ra + rb)
+    return a + t[:, None] * (b - a)
+
+
+def _star_shaped(polygon: np.ndarray) -> bool:
+    """Whether every edge of the counter-clockwise polygon turns counter-clockwise around the origin."""
+    p, q = polygon, np.roll(polygon, -1, axis=0)
+    cross = p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0]
+    return bool(np.all(cross > -1e-9 * np.linalg.norm(p, axis=1) * np.linalg.norm(q, axis=1)))
+
+
+def _grid_faces(rows: int, cols: int) -> np.ndarray:
+    """Faces ``(2 rows cols, 3)`` of a ``(rows + 1) x (cols + 1)`` vertex grid (row-major), each
+    cell as ``(v00, v11, v01)`` and ``(v00, v10, v11)``."""
+    r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    v00 = (r * (cols + 1) + c).ravel()
+    v01, v10 = v00 + 1, v00 + cols + 1
+    v11 = v10 + 1
+    return np.concatenate([np.stack([v00, v11, v01], 1), np.stack([v00, v10, v11], 1)])
+
+
+def _levels(near: float, rise: float, max_angle: float) -> np.ndarray:
+    """``(m + 1,)`` offsets ``0 .. rise`` seen at equal angles from a point ``near`` away (``m`` steps of at
+    most ``max_angle``)."""
+    top = math.atan2(rise, near)
+    m = max(1, math.ceil(top / max_angle))
+    out = near * np.tan(np.linspace(0.0, top, m + 1))
+    out[-1] = rise
     return out
+
+
+def _wall_part(polygon: np.ndarray, cam_h: float, ceil_h: float, max_angle: float) -> tuple[np.ndarray, np.ndarray]:
+    """Walls as grids: columns at equal angles along each edge, rows at equal angles up and down
+    from the camera's height; faces look left of each edge (into a counter-clockwise room)."""
+    verts, faces, base = [], [], 0
+    for a, b in zip(polygon, np.roll(polygon, -1, axis=0), strict=True):
+        pts = _edge_points(a, b, max_angle)
+        e = b - a
+        t = np.clip(-float(a @ e) / max(float(e @ e), 1e-12), 0.0, 1.0)
+        near = max(float(np.linalg.norm(a + t * e)), 1e-3)
+        z = np.concatenate([cam_h - _levels(near, cam_h, max_angle)[::-1], cam_h + _levels(near, ceil_h - cam_h,
+                                                                                          max_angle)[1:]])
+        grid = np.concatenate([np.repeat(pts[None], len(z), 0), np.broadcast_to(z[:, None, None],
+                                                                                (len(z), len(pts), 1))], axis=2)
+        verts.append(grid.reshape(-1, 3))
+        faces.append(_grid_faces(len(z) - 1, len(pts) - 1) + base)
+        base += grid.shape[0] * grid.shape[1]
+    return np.concatenate(verts), np.concatenate(faces)
+
+
+def _flat_part(polygon: np.ndarray, z: float, drop: float, max_angle: float, up: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Floor (``up``) or ceiling at height ``z``, ``drop`` from the camera: sectors around the point
+    under (over) the camera, cut in rings at equal angles; any polygon not star-shaped around the
+    camera is cut by constrained Delaunay and subdivided."""
+    if not _star_shaped(polygon):
+        tris = shapely.constrained_delaunay_triangles(shapely.Polygon(polygon))
+        t2 = np.array([np.asarray(t.exterior.coords)[:3] for t in tris.geoms], dtype=np.float64)
+        ab, ac = t2[:, 1] - t2[:, 0], t2[:, 2] - t2[:, 0]
+        cw = ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0] < 0
+        t2[cw] = t2[cw][:, ::-1]
+        soup = np.concatenate([t2 if up else t2[:, ::-1], np.full(t2.shape[:2] + (1,), z)], axis=2)
+        verts, faces = _indexed(soup)
+        return _refine(verts, faces, np.array([0.0, 0.0, z + (drop if up else -drop)]), max_angle)
+    verts, faces, base = [], [], 0
+    for a, b in zip(polygon, np.roll(polygon, -1, axis=0), strict=True):
+        pts = _edge_points(a, b, max_angle)
+        if len(pts) == 2 and abs(a[0] * b[1] - a[1] * b[0]) < 1e-9 * np.linalg.norm(a) * np.linalg.norm(b):
+            continue  # a radial edge bounds an empty sector
+        for p, q in zip(pts[:-1], pts[1:], strict=True):
+            far = max(float(np.linalg.norm(p)), float(np.linalg.norm(q)))
+            # rings at equal angles from straight down (up) to the far corner, as fractions of it
+            depress = np.linspace(math.pi / 2, math.atan2(drop, far), max(2, math.ceil(
+                (math.pi / 2 - math.atan2(drop, far)) / max_angle) + 1))
+            s = np.concatenate([[0.0], drop / np.tan(depress[1:]) / far])
+            s[-1] = 1.0
+            ring = np.concatenate([[np.zeros(2)], (s[1:, None, None] * np.stack([p, q])[None]).reshape(-1, 2)])
+            n = len(s) - 1  # rings 1..n, each (p_k, q_k) at index 1 + 2 (k - 1) and 2 + 2 (k - 1)
+            pk, qk = 1 + 2 * np.arange(n), 2 + 2 * np.arange(n)
+            tri = [np.array([[0, pk[0], qk[0]]])]
+            if n > 1:
+                tri += [np.stack([pk[:-1], pk[1:], qk[1:]], 1), np.stack([pk[:-1], qk[1:], qk[:-1]], 1)]
+            f = np.concatenate(tri)
+            verts.append(np.concatenate([ring, np.full((len(ring), 1), z)], axis=1))
+            faces.append((f if up else f[:, ::-1]) + base)
+            base += len(ring)
+    return np.concatenate(verts), np.concatenate(faces)
 
 
 def _indexed(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -190,23 +279,47 @@ def _refine(vertices: np.ndarray, faces: np.ndarray, eye: np.ndarray, max_angle:
     return vertices, faces
 
 
-def _unwrap_seam(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Faces crossing the panorama's seam (``u`` spanning more than 1/2) get copies of their
-    ``u < 1/2`` corners with ``u + 1``, so no face stretches across the whole texture."""
-    fu = uv[faces, 0]
-    bad = np.flatnonzero(fu.max(1) - fu.min(1) > 0.5)
-    if not len(bad):
-        return vertices, faces, uv
+def _unwrap(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mend the two singularities of the equirectangular texture.
+
+    The seam: faces whose ``u`` spans more than 1/2 get copies of their ``u < 1/2`` corners
+    with ``u + 1`` (the texture repeats), so no face stretches across the whole image. The
+    poles (the points straight below and above the camera, which have no longitude):
+    each face touching one gets its own copy of it, with the mean ``u`` of its two other
+    corners.
+    """
+    pole = np.hypot(vertices[:, 0], vertices[:, 1]) < 1e-9
+    fu = np.where(pole[faces], np.nan, uv[faces, 0])
+    with np.errstate(invalid="ignore"):
+        span = np.nanmax(np.where(np.isnan(fu), -np.inf, fu), 1) - np.nanmin(np.where(np.isnan(fu), np.inf, fu), 1)
     faces = faces.copy()
-    low = fu[bad] < 0.5
-    src = np.unique(faces[bad][low])
-    new_index = {int(s): len(vertices) + i for i, s in enumerate(src)}
-    sub = faces[bad]
-    sub[low] = [new_index[int(s)] for s in sub[low]]
-    faces[bad] = sub
-    extra_uv = uv[src].copy()
-    extra_uv[:, 0] += 1.0
-    return np.vstack([vertices, vertices[src]]), faces, np.vstack([uv, extra_uv])
+    new_v, new_uv = [vertices], [uv]
+    n = len(vertices)
+    bad = np.flatnonzero(span > 0.5)
+    if len(bad):
+        low = (fu[bad] < 0.5) & ~pole[faces[bad]]
+        src = np.unique(faces[bad][low])
+        new_index = np.full(n, -1)
+        new_index[src] = n + np.arange(len(src))
+        sub = faces[bad]
+        sub[low] = new_index[sub[low]]
+        faces[bad] = sub
+        extra = uv[src].copy()
+        extra[:, 0] += 1.0
+        new_v.append(vertices[src])
+        new_uv.append(extra)
+        n += len(src)
+    uv_all = np.vstack(new_uv)
+    n0 = len(vertices)
+    at_pole = (faces < n0) & pole[np.minimum(faces, n0 - 1)]  # (F, 3); seam copies are never poles
+    for f in np.flatnonzero(at_pole.any(1) & ~at_pole.all(1)):
+        u_mean = float(uv_all[faces[f][~at_pole[f]], 0].mean())
+        for j in np.flatnonzero(at_pole[f]):
+            new_v.append(vertices[faces[f, j]][None])
+            new_uv.append(np.array([[u_mean, uv_all[faces[f, j], 1]]]))
+            faces[f, j] = n
+            n += 1
+    return np.vstack(new_v), faces, np.vstack(new_uv)
 
 
 def _texture(image: np.ndarray, max_width: int = MAX_TEXTURE_WIDTH):
@@ -244,25 +357,16 @@ def room_parts(plan: FloorPlan, ceiling_height_m: float | None = None,
         raise ValueError("the floor plan has no ceiling height estimate; pass ceiling_height_m")
     if not hc > h:
         raise ValueError(f"ceiling height {hc:.3f} m is not above the camera ({h:.3f} m)")
-    eye = np.array([0.0, 0.0, h])
     v2 = plan.vertices_m
-    nxt = np.roll(v2, -1, axis=0)
-    tri2 = _floor_triangles(v2)  # (T, 3, 2) counter-clockwise: normal up
-    pad = lambda t, z: np.concatenate([t, np.full(t.shape[:-1] + (1,), z)], axis=-1)  # noqa: E731
-    soups = {
-        "floor": pad(tri2, 0.0),
-        "ceiling": pad(tri2[:, ::-1], hc),  # reversed: normal down, into the room
+    ang = math.radians(max_angle_deg)
+    parts = {
+        "floor": _flat_part(v2, 0.0, h, ang, up=True),
+        "ceiling": _flat_part(v2, hc, hc - h, ang, up=False),
+        "walls": _wall_part(v2, h, hc, ang),
     }
-    a, b = pad(v2, 0.0), pad(nxt, 0.0)
-    c, d = pad(nxt, hc), pad(v2, hc)
-    # wall quads a-b-c-d; (a, c, b) and (a, d, c) face left of the edge, into a CCW room
-    soups["walls"] = np.concatenate([np.stack([a, c, b], 1), np.stack([a, d, c], 1)])
     out = {}
-    for part, soup in soups.items():
-        verts, faces = _indexed(soup)
-        verts, faces = _refine(verts, faces, eye, math.radians(max_angle_deg))
-        uv = panorama_uv(verts, h)
-        out[part] = _unwrap_seam(verts, faces, uv)
+    for part, (verts, faces) in parts.items():
+        out[part] = _unwrap(verts, faces, panorama_uv(verts, h))
     return out
 
 

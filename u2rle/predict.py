@@ -33,10 +33,10 @@ import shapely
 import torch
 
 from u2rle import geometry
-from u2rle.floorplan import FloorPlan, floor_plan
 from u2rle.data.horizonnet import corners_to_layout, read_label_cor
 from u2rle.data.sample import read_panorama, resize_panorama
 from u2rle.export import check_formats, write_exports
+from u2rle.floorplan import FloorPlan, floor_plan
 from u2rle.inference import forward_images
 from u2rle.merge import MergePolicy, PolicySearchResult, uncertainty_m
 from u2rle.metrics import MAX_DEPTH_M, estimate_ceiling_height_m, iou_2d
