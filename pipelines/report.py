@@ -8,9 +8,10 @@ and writes into ``DIR``:
 
 - ``report.md``: the document in Markdown (tables in the paper's format, figures linked
   as the PNG files beside it);
-- ``report.html``: the same document rendered by the small converter below, with inline
-  CSS and every figure embedded as a base64 data URI. No script, no network: the page
-  opens offline and can be mailed around without an MLflow server;
+- ``report.html``: the same document, its Markdown rendered by markdown-it-py into the
+  Jinja2 template ``pipelines/templates/report.html.j2`` (inline CSS), every figure embedded
+  as a base64 data URI. No script, no network: the page opens offline and can be mailed
+  around without an MLflow server;
 - the PNG figures (``curves_*.png``, ``heatmap_*.png``, ``params_*.png``, ``scatter_*.png``,
   ``ablation_*.png``).
 
@@ -19,7 +20,8 @@ newest first), then one for trial runs outside any sweep (``u2rle trial`` debug 
 A section holds: a summary (trials finished / failed, best trial, its merge policy,
 objective and test metrics); the trials in the paper's table format (mean depth error per
 ground-truth depth bin 1..10 m and 2D IoU %, best objective first, the paper's ``zind_main``
-rows beside them when ``$U2RLE_PAPER_TABLES`` names the paper's tables) with a scalar table
+rows beside them, from the tables shipped in ``u2rle/data/paper_tables.json`` or
+``$U2RLE_PAPER_TABLES``) with a scalar table
 and the failed trials apart; the best trial's initial / refinement / merged rows (validation,
 and test when the sweep scored it) beside ``ablation_two_stage_zind``; error-vs-depth curves;
 the best trial's merge-policy heatmap; the sampled hyper-parameters against the objective
@@ -49,9 +51,9 @@ import numpy as np
 from u2rle.merge import PolicySearchResult
 from u2rle.metrics import N_DEPTH_BINS
 from u2rle.plots import plot_depth_error, plot_policy_heatmap
-from u2rle.tables import load_paper_tables, paper_table
+from u2rle.tables import PAPER_TABLES_ENV, load_paper_tables, paper_table
 
-__all__ = ["build_report", "markdown_to_html", "plot_parallel_coordinates", "plot_param_scatter"]
+__all__ = ["build_report", "markdown_to_html", "render_page", "plot_parallel_coordinates", "plot_param_scatter"]
 
 log = logging.getLogger(__name__)
 
@@ -70,26 +72,7 @@ SCALAR_COLUMNS = (  # (metric key without prefix, header, scale, digits)
     ("area_err_m2", "area err (m²)", 1.0, 3),
 )
 
-CSS = """
-body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 2em auto;
-       max-width: 1200px; padding: 0 1em; color: #222; line-height: 1.45; }
-h1 { border-bottom: 2px solid #444; padding-bottom: .2em; }
-h2 { border-bottom: 1px solid #bbb; margin-top: 2.2em; padding-bottom: .15em; }
-h3 { margin-top: 1.6em; }
-h4, h5, h6 { font-size: 1em; margin-bottom: .4em; }
-table { border-collapse: collapse; margin: .6em 0 1.2em; font-size: 13px; }
-th, td { border: 1px solid #ccc; padding: 3px 7px; }
-th { background: #f0f0f0; }
-tbody tr:nth-child(even) { background: #fafafa; }
-tr.paper td { color: #666; font-style: italic; }
-td.num, th.num { text-align: right; font-variant-numeric: tabular-nums; }
-code { background: #f3f3f3; padding: 0 3px; border-radius: 3px; font-size: 90%; }
-pre { background: #f6f6f6; padding: .6em; overflow-x: auto; }
-figure { margin: 1em 0; }
-figure img { max-width: 100%; border: 1px solid #ddd; }
-figcaption { font-size: 13px; color: #555; }
-.note { background: #fff6d6; border-left: 4px solid #e0b400; padding: .4em .8em; }
-"""
+TEMPLATE = "report.html.j2"  # in pipelines/templates: the page around the rendered Markdown
 
 
 # --------------------------------------------------------------------------------------
@@ -452,23 +435,14 @@ def plot_param_scatter(
 
 
 # --------------------------------------------------------------------------------------
-# Markdown -> HTML (headings, pipe tables, lists, code blocks, paragraphs, inline marks)
+# Markdown -> HTML (markdown-it-py, CommonMark with tables; raw HTML is escaped)
 # --------------------------------------------------------------------------------------
+SAFE_LINK = re.compile(r"^(https?://|#|[^:/?#]*(?:[/?#]|$))", re.I)  # web links, anchors, relative paths
+
+
 def _slug(text: str) -> str:
     s = re.sub(r"[^\w\s-]", "", re.sub(r"`|\*\*", "", text).lower())
     return re.sub(r"[\s]+", "-", s.strip()) or "section"
-
-
-def _split_row(line: str) -> list[str]:
-    s = line.strip()
-    s = s[1:] if s.startswith("|") else s
-    s = s[:-1] if s.endswith("|") and not s.endswith("\\|") else s
-    return [c.strip() for c in re.split(r"(?<!\\)\|", s)]
-
-
-def _is_separator(line: str) -> bool:
-    cells = _split_row(line)
-    return line.strip().startswith("|") and bool(cells) and all(re.fullmatch(r":?-{1,}:?", c) for c in cells)
 
 
 def _data_uri(path: Path) -> str:
@@ -477,125 +451,99 @@ def _data_uri(path: Path) -> str:
         base64.b64encode(path.read_bytes()).decode("ascii")
 
 
-def _inline(text: str, image_dir: Path | None) -> str:
-    codes: list[str] = []
+def _inline_tokens(children: list, image_dir: Path | None) -> list:
+    """Inline tokens with unsafe links unwrapped and local images embedded (or noted as missing)."""
+    from markdown_it.token import Token
 
-    def keep(m: re.Match) -> str:
-        codes.append(m.group(1))
-        return f"\x00{len(codes) - 1}\x00"
-
-    s = re.sub(r"`([^`]+)`", keep, text)
-    s = html.escape(s.replace("\\|", "|"), quote=True)
-
-    def image(m: re.Match) -> str:
-        alt, src = m.group(1), html.unescape(m.group(2))
-        path = (image_dir / src) if image_dir is not None and not src.startswith(("data:", "/")) else None
-        if path is None or not path.is_file():
-            return f'<span class="note">[missing figure: {alt}]</span>'
-        return f'<img src="{_data_uri(path)}" alt="{alt}">'
-
-    def link(m: re.Match) -> str:
-        label, href = m.group(1), m.group(2)
-        if re.match(r"^[a-zA-Z][\w+.-]*:", html.unescape(href)) and not href.startswith(("http:", "https:")):
-            return label  # no javascript:, file: ... links in a shared page
-        return f'<a href="{href}">{label}</a>'
-
-    s = re.sub(r"!\[([^\]]*)\]\(([^)\s]+)\)", image, s)
-    s = re.sub(r"\[([^\]]+)\]\(([^)\s]+)\)", link, s)
-    s = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", s)
-    return re.sub(r"\x00(\d+)\x00", lambda m: f"<code>{html.escape(codes[int(m.group(1))])}</code>", s)
+    out, dropped = [], 0
+    for tok in children:
+        if tok.type == "link_open" and not SAFE_LINK.match(str(tok.attrGet("href") or "")):
+            dropped += 1  # keep the label, drop the link (no javascript:, file: ... in a shared page)
+            continue
+        if tok.type == "link_close" and dropped:
+            dropped -= 1
+            continue
+        if tok.type == "image":
+            src = str(tok.attrGet("src") or "")
+            path = image_dir / src if image_dir is not None and not re.match(r"^[a-z][\w+.-]*:|/", src, re.I) else None
+            if path is None or not path.is_file():
+                note = Token("html_inline", "", 0)
+                note.content = f'<span class="note">[missing figure: {html.escape(tok.content)}]</span>'
+                out.append(note)
+                continue
+            tok.attrSet("src", _data_uri(path))
+        out.append(tok)
+    return out
 
 
-def _table_html(lines: list[str], image_dir: Path | None) -> str:
-    head = _split_row(lines[0])
-    aligns = ["num" if c.endswith(":") else "" for c in _split_row(lines[1])]
-    aligns += [""] * (len(head) - len(aligns))
+def _u2rle_rules(state: Any, image_dir: Path | None) -> None:
+    """The page's conventions on the parsed tokens (a markdown-it core rule).
 
-    def cls(j: int) -> str:
-        return f' class="{aligns[j]}"' if j < len(aligns) and aligns[j] else ""
-
-    out = ["<table>", "<thead><tr>" + "".join(f"<th{cls(j)}>{_inline(c, image_dir)}</th>"
-                                             for j, c in enumerate(head)) + "</tr></thead>", "<tbody>"]
-    for line in lines[2:]:
-        cells = _split_row(line)
-        row_cls = ' class="paper"' if cells and cells[0].endswith("(paper)") else ""
-        out.append(f"<tr{row_cls}>" + "".join(f"<td{cls(j)}>{_inline(c, image_dir)}</td>"
-                                              for j, c in enumerate(cells)) + "</tr>")
-    out += ["</tbody>", "</table>"]
-    return "\n".join(out)
-
-
-def markdown_to_html(text: str, image_dir: Path | None = None) -> str:
-    """The Markdown subset u2rle writes, as an HTML fragment.
-
-    Handles ATX headings (with ``id`` anchors from :func:`_slug`), pipe tables (``---:``
-    right-aligns a column; rows named "... (paper)" get ``class="paper"``), ``-`` lists,
-    fenced code, paragraphs (``> `` lines become notes), and inline code, bold, links and
-    images; an image path relative to ``image_dir`` is embedded as a base64 data URI, and
-    a paragraph that is one image becomes a ``<figure>`` with its alt text as caption.
-    All text is HTML-escaped.
+    Headings get unique ``id`` anchors (:func:`_slug`); right-aligned table columns get
+    ``class="num"``, rows named "... (paper)" ``class="paper"``; quotes are notes; a
+    paragraph that is one image becomes a ``<figure>`` captioned by its alt text.
     """
-    lines = text.splitlines()
-    out: list[str] = []
-    para: list[str] = []
+    from markdown_it.token import Token
+
+    tokens = state.tokens
     used: set[str] = set()
-
-    def flush() -> None:
-        if not para:
-            return
-        joined = " ".join(para)
-        m = re.fullmatch(r"!\[([^\]]*)\]\(([^)\s]+)\)", joined)
-        if m:
-            out.append(f"<figure>{_inline(joined, image_dir)}<figcaption>{html.escape(m.group(1))}"
-                       "</figcaption></figure>")
-        elif all(p.startswith(">") for p in para):
-            out.append(f'<p class="note">{_inline(" ".join(p.lstrip("> ") for p in para), image_dir)}</p>')
-        else:
-            out.append(f"<p>{_inline(joined, image_dir)}</p>")
-        para.clear()
-
     i = 0
-    while i < len(lines):
-        s = lines[i].strip()
-        heading = re.match(r"^(#{1,6})\s+(.*?)\s*#*$", s)
-        if not s:
-            flush()
-            i += 1
-        elif s.startswith("```"):
-            flush()
-            j = i + 1
-            while j < len(lines) and not lines[j].strip().startswith("```"):
-                j += 1
-            out.append("<pre>" + html.escape("\n".join(lines[i + 1 : j])) + "</pre>")
-            i = j + 1
-        elif heading:
-            flush()
-            level, title = len(heading.group(1)), heading.group(2)
+    while i < len(tokens):
+        tok = tokens[i]
+        if tok.type == "heading_open":
+            title = tokens[i + 1].content
             anchor, n = _slug(title), 2
             while anchor in used:
                 anchor, n = f"{_slug(title)}-{n}", n + 1
             used.add(anchor)
-            out.append(f'<h{level} id="{anchor}">{_inline(title, image_dir)}</h{level}>')
-            i += 1
-        elif s.startswith("|") and i + 1 < len(lines) and _is_separator(lines[i + 1]):
-            flush()
-            j = i + 2
-            while j < len(lines) and lines[j].strip().startswith("|"):
-                j += 1
-            out.append(_table_html([ln.strip() for ln in lines[i:j]], image_dir))
-            i = j
-        elif re.match(r"^[-*]\s+", s):
-            flush()
-            items = []
-            while i < len(lines) and re.match(r"^[-*]\s+", lines[i].strip()):
-                items.append("<li>" + _inline(re.sub(r"^[-*]\s+", "", lines[i].strip()), image_dir) + "</li>")
-                i += 1
-            out.append("<ul>\n" + "\n".join(items) + "\n</ul>")
-        else:
-            para.append(s)
-            i += 1
-    flush()
-    return "\n".join(out)
+            tok.attrSet("id", anchor)
+        elif tok.type in ("th_open", "td_open") and "text-align:right" in str(tok.attrGet("style") or ""):
+            del tok.attrs["style"]
+            tok.attrSet("class", "num")
+        elif tok.type == "tr_open":
+            first = next((t for t in tokens[i + 1:] if t.type == "inline"), None)
+            if first is not None and first.content.strip().endswith("(paper)"):
+                tok.attrSet("class", "paper")
+        elif tok.type == "blockquote_open":
+            tok.attrSet("class", "note")
+        elif tok.type == "inline" and tok.children is not None:
+            tok.children = _inline_tokens(tok.children, image_dir)
+            kids = [c for c in tok.children if not (c.type == "text" and not c.content.strip())]
+            if (len(kids) == 1 and kids[0].type == "image" and i > 0 and tokens[i - 1].type == "paragraph_open"
+                    and tokens[i + 1].type == "paragraph_close"):
+                tokens[i - 1].tag = tokens[i + 1].tag = "figure"
+                caption = Token("html_block", "", 0)
+                caption.content = f"<figcaption>{html.escape(kids[0].content)}</figcaption>\n"
+                tokens.insert(i + 1, caption)
+        i += 1
+
+
+def markdown_to_html(text: str, image_dir: Path | None = None) -> str:
+    """Markdown (CommonMark and pipe tables, by markdown-it-py) as an HTML fragment.
+
+    Raw HTML in the text is escaped. Headings get ``id`` anchors from :func:`_slug`;
+    ``---:`` columns are right-aligned (``class="num"``); rows named "... (paper)" get
+    ``class="paper"``; ``> `` quotes are notes; an image path relative to ``image_dir`` is
+    embedded as a base64 data URI (any other image is noted as missing: the page never
+    fetches anything); a paragraph that is one image becomes a ``<figure>`` with its alt
+    text as caption; links other than web links, anchors and relative paths keep only
+    their text.
+    """
+    from markdown_it import MarkdownIt
+
+    md = MarkdownIt("commonmark", {"html": False}).enable("table")
+    md.validateLink = lambda url: True  # unsafe links are unwrapped by _u2rle_rules instead of left as text
+    md.core.ruler.push("u2rle", lambda state: _u2rle_rules(state, image_dir))
+    return md.render(text)
+
+
+def render_page(experiment: str, body: str) -> str:
+    """The whole page: the Jinja2 template ``pipelines/templates/report.html.j2`` around ``body``."""
+    from jinja2 import Environment, PackageLoader, StrictUndefined, select_autoescape
+
+    env = Environment(loader=PackageLoader("pipelines", "templates"), autoescape=select_autoescape(["j2", "html"]),
+                      undefined=StrictUndefined, keep_trailing_newline=True)
+    return env.get_template(TEMPLATE).render(experiment=experiment, body=body)
 
 
 def _demote(markdown: str, by: int) -> str:
@@ -883,8 +831,7 @@ def build_report(experiment: str, tracking_uri: str, out_dir: str | Path) -> Pat
             "Metrics are validation values unless marked test; depth errors in metres, IoU in percent; "
             f"{MISSING} marks a missing value.", ""]
     if ctx.paper is None:
-        head += ["> The paper's own rows are not shown: set `U2RLE_PAPER_TABLES` to a "
-                 "`paper_tables.json`.", ""]
+        head += [f"> The paper's own rows are not shown: `${PAPER_TABLES_ENV}` names a missing file.", ""]
     if not runs:
         head += ["> **This experiment has no runs.**", ""]
     elif not any(t.state == "finished" for t in runs):
@@ -894,11 +841,7 @@ def build_report(experiment: str, tracking_uri: str, out_dir: str | Path) -> Pat
     markdown = "\n".join(head + [line for _, body in sections for line in body]).rstrip() + "\n"
     (out / "report.md").write_text(markdown)
 
-    body = markdown_to_html(markdown, image_dir=out)
-    page = (f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
-            f'<meta name="viewport" content="width=device-width, initial-scale=1">\n'
-            f"<title>u2rle report: {html.escape(experiment)}</title>\n<style>{CSS}</style>\n</head>\n"
-            f"<body>\n{body}\n</body>\n</html>\n")
+    page = render_page(experiment, markdown_to_html(markdown, image_dir=out))
     path = out / "report.html"
     path.write_text(page)
     return path

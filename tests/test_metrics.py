@@ -215,7 +215,9 @@ def test_paper_table_and_loader(tmp_path, monkeypatch):
     assert md[3].startswith("| U2RLE (paper) | 0.034 |") and md[3].endswith("| 91.39 |")
 
     monkeypatch.delenv("U2RLE_PAPER_TABLES", raising=False)
-    assert load_paper_tables() is None
+    shipped = load_paper_tables()  # the copy inside the package: the paper's published rows
+    assert shipped["zind_main"]["U2RLE"] == paper["U2RLE"] and "_about" not in shipped
+    assert shipped["zind_main"]["HorizonNet"]["iou2d"] == 89.80
     assert load_paper_tables(tmp_path / "missing.json") is None
     path = tmp_path / "paper_tables.json"
     path.write_text(json.dumps({"_about": "x", "zind_main": paper}))

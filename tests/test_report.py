@@ -196,5 +196,37 @@ def test_markdown_to_html():
     assert '<a href="https://example.org">a link</a>' in out
     assert '<th class="num">1</th>' in out and '<td class="num">0.1</td>' in out
     assert '<tr class="paper">' in out and out.count("<tr>") == 2  # header and our row
-    assert "<ul>" in out and '<p class="note">a note</p>' in out
-    assert "javascript" not in out
+    assert "<ul>" in out and '<blockquote class="note">\n<p>a note</p>' in out
+    assert "javascript" not in out and "bad" in out  # the unsafe link keeps its label only
+
+
+def test_paper_rows_ship_with_the_package(tmp_path, monkeypatch):
+    monkeypatch.delenv("U2RLE_PAPER_TABLES", raising=False)
+    uri, client, eid = _store(tmp_path, "a<b")
+    _trial(client, eid, None, "solo", 0.4, {})
+    page = build_report("a<b", uri, tmp_path / "out").read_text()
+    md = (tmp_path / "out" / "report.md").read_text()
+    # the published rows, without any environment variable
+    assert _cells(md, "U2RLE (paper)")[-1] == "91.39" and _cells(md, "HorizonNet (paper)")[1] == "0.035"
+    assert "| Two-stage (U2RLE) (paper) |" in md
+    assert '<tr class="paper">' in page and "U2RLE_PAPER_TABLES" not in md
+    # the page comes from the Jinja2 template, the experiment name escaped
+    assert page.startswith("<!DOCTYPE html>") and '<meta name="generator" content="u2rle report">' in page
+    assert "<title>u2rle report: a&lt;b</title>" in page and "<style>" in page and "<script" not in page
+
+
+def test_markdown_images_are_inlined_or_noted(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(1, 1))
+    ax.plot([0, 1])
+    fig.savefig(tmp_path / "fig.png")
+    plt.close(fig)
+    out = markdown_to_html("![A caption](fig.png)\n\nSee ![remote](https://example.org/x.png) and "
+                           "![gone](missing.png).\n\n<script>alert(1)</script>\n", image_dir=tmp_path)
+    assert '<figure><img src="data:image/png;base64,' in out and "<figcaption>A caption</figcaption>" in out
+    assert 'src="http' not in out and "[missing figure: remote]" in out and "[missing figure: gone]" in out
+    assert "<script>" not in out and "&lt;script&gt;" in out

@@ -2,10 +2,10 @@
 
 The paper reports, per model, the mean depth error (metres) in each ground-truth depth
 bin 1..10 m and the 2D IoU (%). :func:`paper_table` prints our rows in that format, with
-the paper's rows beside them (labelled "(paper)"). The paper's tables are not shipped
-with u2rle: :func:`load_paper_tables` reads a JSON file shaped like ``paper_tables.json``
-(``{table_name: {row_name: {"bins": [10 values], "iou2d": percent}}}``) from a path or
-the environment variable ``U2RLE_PAPER_TABLES``.
+the paper's rows beside them (labelled "(paper)"). The paper's published tables ship with
+u2rle (``u2rle/data/paper_tables.json``, ``{table_name: {row_name: {"bins": [10 values],
+"iou2d": percent}}}``); :func:`load_paper_tables` reads them, or a file of the same shape
+named by a path or by the environment variable ``U2RLE_PAPER_TABLES``.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +22,10 @@ import numpy as np
 from u2rle.metrics import N_DEPTH_BINS
 from u2rle.plots import row_bins
 
-__all__ = ["PAPER_TABLES_ENV", "paper_table", "metrics_table", "load_paper_tables"]
+__all__ = ["PAPER_TABLES_ENV", "PAPER_TABLES_RESOURCE", "paper_table", "metrics_table", "load_paper_tables"]
 
 PAPER_TABLES_ENV = "U2RLE_PAPER_TABLES"
+PAPER_TABLES_RESOURCE = ("u2rle.data", "paper_tables.json")  # (package, file) of the shipped tables
 
 
 def _iou_percent(row: dict[str, Any]) -> float:
@@ -103,20 +105,27 @@ def metrics_table(rows: dict[str, dict[str, Any]], keys: list[str] | None = None
 
 
 def load_paper_tables(path: str | Path | None = None) -> dict[str, dict[str, Any]] | None:
-    """The paper's tables from ``path`` or ``$U2RLE_PAPER_TABLES``; ``None`` when neither exists.
+    """The paper's tables: from ``path``, else ``$U2RLE_PAPER_TABLES``, else the shipped copy.
 
-    Keys starting with ``_`` (comments such as ``_about``) are dropped. A file that exists
-    but is not a JSON object raises ``ValueError``.
+    A ``path`` (or environment variable) naming a missing file gives ``None``. Keys starting
+    with ``_`` (comments such as ``_about``) are dropped. A file that is not a JSON object
+    raises ``ValueError`` naming it.
     """
     if path is None:
-        env = os.environ.get(PAPER_TABLES_ENV)
-        if not env:
+        path = os.environ.get(PAPER_TABLES_ENV) or None
+    if path is None:
+        package, name = PAPER_TABLES_RESOURCE
+        where = f"{package}/{name}"
+        text = resources.files(package).joinpath(name).read_text(encoding="utf-8")
+    else:
+        where = Path(path).expanduser()
+        if not where.is_file():
             return None
-        path = env
-    path = Path(path).expanduser()
-    if not path.is_file():
-        return None
-    data = json.loads(path.read_text())
+        text = where.read_text(encoding="utf-8")
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{where}: not valid JSON ({exc})") from exc
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a JSON object of tables")
+        raise ValueError(f"{where}: expected a JSON object of tables")
     return {k: v for k, v in data.items() if not str(k).startswith("_")}
