@@ -51,7 +51,7 @@ import numpy as np
 import shapely
 
 from u2rle import geometry
-from u2rle.metrics import MAX_DEPTH_M, estimate_ceiling_height_m, iou_2d
+from u2rle.metrics import MAX_DEPTH_M, MIN_DEPTH_M, estimate_ceiling_height_m, iou_2d
 
 __all__ = ["FloorPlanOptions", "FloorPlan", "floor_plan", "manhattan_axes"]
 
@@ -60,6 +60,9 @@ METHOD_DP = "douglas-peucker"
 _MIN_FIT_COLUMNS = 2  # a wall line needs at least two floor points
 _MERGE_VERTEX_M = 1e-3  # vertices closer than this are one
 _COLLINEAR_DEG = 0.5  # a vertex turning less than this between two walls is dropped
+# a constructed corner lies within these factors of the boundary's depths beside it
+MIN_VERTEX_DEPTH_RATIO = 0.7
+MAX_VERTEX_DEPTH_RATIO = 1.3
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,12 @@ class FloorPlanOptions:
             ``W/2``-row panorama, before the wall is split (and the bound for merging).
         tolerance_rel: largest depth residual of a wall fit, as a fraction of the
             column's depth (both tolerances must hold).
+        sigma_scale: with a per-column ``sigma`` (the initial stage's standard deviation
+            of the floor latitude), a column's tolerances grow to ``sigma_scale`` sigma
+            (in pixels, and as the relative depth error it means), so an uncertain
+            boundary is fitted by fewer walls instead of being followed wiggle by wiggle.
+        max_tolerance_px: the most ``sigma`` can widen the pixel tolerance to (and the
+            relative one to its depth equivalent).
         jump_ratio: neighbouring columns whose depths differ by this factor (and by
             ``jump_min_m``) are an occlusion break.
         jump_min_m: see ``jump_ratio`` (metres).
@@ -91,6 +100,8 @@ class FloorPlanOptions:
     corner_margin_frac: float = 1.0 / 512
     tolerance_px: float = 1.0
     tolerance_rel: float = 0.02
+    sigma_scale: float = 2.5
+    max_tolerance_px: float = 4.0
     jump_ratio: float = 1.05
     jump_min_m: float = 0.10
     corner_slack_frac: float = 1.0 / 64
@@ -101,7 +112,7 @@ class FloorPlanOptions:
     def __post_init__(self) -> None:
         if not 0.0 <= self.corner_threshold <= 1.0:
             raise ValueError(f"corner_threshold must be in [0, 1], got {self.corner_threshold}")
-        if not (self.tolerance_px > 0 and self.tolerance_rel > 0):
+        if not (self.tolerance_px > 0 and self.tolerance_rel > 0 and self.sigma_scale >= 0):
             raise ValueError(f"tolerances must be positive, got {self.tolerance_px} px, {self.tolerance_rel}")
         if not self.jump_ratio > 1.0:
             raise ValueError(f"jump_ratio must be > 1, got {self.jump_ratio}")
@@ -227,18 +238,31 @@ class _Line:
 class _Columns:
     """The per-column layout: points, rays and weights, each ``(W, ...)``."""
 
-    def __init__(self, floor_lat: np.ndarray, camera_height_m: float) -> None:
+    def __init__(self, floor_lat: np.ndarray, camera_height_m: float, opts: FloorPlanOptions,
+                 sigma: np.ndarray | None = None) -> None:
         lat = np.asarray(floor_lat, dtype=np.float64).ravel()
         self.w = len(lat)
         self.h = float(camera_height_m)
         depth = geometry.floor_lat_to_depth(lat, self.h)
-        depth = np.where(np.isfinite(depth), np.minimum(depth, MAX_DEPTH_M), MAX_DEPTH_M)
+        # at or above the horizon: the farthest wall; below the nadir (lat < -pi/2): at the camera's feet
+        depth = np.where(np.isfinite(depth), np.clip(depth, MIN_DEPTH_M, MAX_DEPTH_M), MAX_DEPTH_M)
+        depth = np.where(lat <= -np.pi / 2, MIN_DEPTH_M, depth)
         self.depth = depth
         self.lat = geometry.depth_to_floor_lat(depth, self.h)  # consistent with the clipped depth
         self.rays = geometry.lon_to_dir(geometry.column_lons(self.w))  # (W, 2)
         self.points = depth[:, None] * self.rays  # (W, 2)
         self.weights = 1.0 / (depth**2 + self.h**2) ** 2
         self.px_per_rad = (self.w / 2) / np.pi
+        # per-column tolerances (W,): latitude residual in pixels, depth residual relative to depth
+        self.tol_px = np.full(self.w, opts.tolerance_px)
+        self.tol_rel = np.full(self.w, opts.tolerance_rel)
+        if sigma is not None:
+            sig = np.nan_to_num(np.asarray(sigma, dtype=np.float64).ravel(), nan=0.0, posinf=0.0)
+            # radians, at most max_tolerance_px: a very uncertain boundary is still followed roughly
+            spread = np.minimum(opts.sigma_scale * np.abs(sig), opts.max_tolerance_px / self.px_per_rad)
+            # d(depth) / depth = d(lat) (d / h + h / d) for d = h / tan(-lat)
+            self.tol_px = np.maximum(self.tol_px, spread * self.px_per_rad)
+            self.tol_rel = np.maximum(self.tol_rel, spread * (depth / self.h + self.h / depth))
 
     def ray(self, pos: float) -> np.ndarray:
         return geometry.lon_to_dir(geometry.col_to_lon(pos, self.w))
@@ -259,10 +283,10 @@ class _Columns:
         return _Line(n, o, c, float(along.max() - along.min()) if len(along) else 0.0)
 
     def residuals(self, idx: np.ndarray, line: _Line) -> tuple[np.ndarray, np.ndarray]:
-        """Residuals of columns ``idx`` against ``line``: ``(latitude in pixels, relative depth)``.
+        """Signed residuals of columns ``idx`` against ``line``: ``(latitude in pixels, relative depth)``.
 
         Both compare the column's floor point with where the line meets the column's ray
-        (``inf`` where the ray misses the line); the relative one is ``|t - d| / d``.
+        (``inf`` where the ray misses the line); the relative one is ``(t - d) / d``.
         """
         nu = self.rays[idx] @ line.n
         hit = nu > 1e-9
@@ -270,8 +294,8 @@ class _Columns:
             t = np.where(hit, line.o / np.where(hit, nu, 1.0), np.inf)
         t = np.minimum(t, MAX_DEPTH_M)
         lat_line = geometry.depth_to_floor_lat(t, self.h)
-        px = np.where(hit, np.abs(self.lat[idx] - lat_line) * self.px_per_rad, np.inf)
-        rel = np.where(hit, np.abs(t - self.depth[idx]) / self.depth[idx], np.inf)
+        px = np.where(hit, (self.lat[idx] - lat_line) * self.px_per_rad, np.inf)
+        rel = np.where(hit, (t - self.depth[idx]) / self.depth[idx], np.inf)
         return px, rel
 
 
@@ -300,7 +324,7 @@ def _jumps(cols: _Columns, ratio: float, min_m: float) -> list[float]:
     """
     d = cols.depth
     nxt = np.roll(d, -1)
-    lr = np.abs(np.log(nxt / d))  # (W,) between column i and i + 1
+    lr = np.abs(np.log(nxt / d))  # (W,) between column i and i + 1 (depths are clipped to > 0)
     # a step, not the steady growth of depth along a wall seen at a grazing angle
     isolated = lr > 2.0 * np.maximum(np.roll(lr, 1), np.roll(lr, -1))
     step = (lr > math.log(ratio)) & (np.abs(nxt - d) > min_m) & isolated
@@ -337,11 +361,12 @@ class _Builder:
         return [self.columns_between(breaks[k], breaks[(k + 1) % n], same=(n == 1)) for k in range(n)]
 
     def tolerance_ok(self, idx: np.ndarray, line: _Line) -> tuple[bool, float]:
-        """Whether the line fits every column within both tolerances; the worst ratio residual / tolerance."""
+        """Whether the line fits every column of ``idx`` within both of its tolerances;
+        returns ``(ok, the worst ratio residual / tolerance)``."""
         if not len(idx):
             return True, 0.0
         px, rel = self.cols.residuals(idx, line)
-        worst = float(max((px / self.opts.tolerance_px).max(), (rel / self.opts.tolerance_rel).max()))
+        worst = float(max(np.abs(px / self.cols.tol_px[idx]).max(), np.abs(rel / self.cols.tol_rel[idx]).max()))
         return worst <= 1.0, worst
 
     # -- the loop ---------------------------------------------------------------
@@ -489,26 +514,38 @@ def _intersect(a: _Line, b: _Line) -> np.ndarray | None:
     return np.array([x, y])
 
 
+def _plausible(p: np.ndarray | None, lo: float, hi: float) -> bool:
+    """Whether a constructed vertex lies at a depth the boundary supports (no spikes)."""
+    if p is None:
+        return False
+    r = float(np.linalg.norm(p))
+    return MIN_VERTEX_DEPTH_RATIO * lo <= r <= MAX_VERTEX_DEPTH_RATIO * hi + 0.1
+
+
 def _corner_vertices(builder: _Builder, brk: _Break, before: _Line, after: _Line,
                      idx_before: np.ndarray, idx_after: np.ndarray) -> tuple[list[np.ndarray], str]:
-    """Vertices at one break ``[v]`` or ``[v_before, v_after]`` and the kind of the edge between two."""
+    """Vertices at one break ``[v]`` or ``[v_before, v_after]`` and the kind of the edge between two.
+
+    A vertex must lie at a depth within ``MIN/MAX_VERTEX_DEPTH_RATIO`` of the boundary's
+    depths beside the break; otherwise the boundary's own point on the break's ray is used.
+    """
     cols = builder.cols
-    near = np.concatenate([idx_before[-3:], idx_after[:3]])
-    local_depth = float(cols.depth[near].max()) if len(near) else MAX_DEPTH_M
+    d_pos = float(np.interp(brk.pos, np.arange(cols.w + 1), np.append(cols.depth, cols.depth[0])))
+    d_before = float(cols.depth[idx_before[-1]]) if len(idx_before) else d_pos
+    d_after = float(cols.depth[idx_after[0]]) if len(idx_after) else d_pos
     if brk.kind != "jump":
         x = _intersect(before, after)
         if x is not None:
-            r = float(np.linalg.norm(x))
             col = float(geometry.lon_to_col(geometry.xy_to_lon(x), cols.w))
             off = (col - brk.pos + cols.w / 2) % cols.w - cols.w / 2
-            if r <= min(MAX_DEPTH_M, 1.5 * local_depth + 0.5) and abs(off) <= builder.slack:
+            near = (d_pos, d_before, d_after)
+            if abs(off) <= builder.slack and _plausible(x, min(near), max(near)):
                 return [x], "wall"
     ray = cols.ray(brk.pos)
-    fallback = float(np.interp(brk.pos, np.arange(cols.w + 1), np.append(cols.depth, cols.depth[0]))) * ray
     va = _ray_hit(ray, before)
     vb = _ray_hit(ray, after)
-    va = fallback if va is None else va
-    vb = fallback if vb is None else vb
+    va = va if _plausible(va, d_before, d_before) else d_before * ray
+    vb = vb if _plausible(vb, d_after, d_after) else d_after * ray
     if np.linalg.norm(va - vb) < _MERGE_VERTEX_M:
         return [0.5 * (va + vb)], "wall"
     return [va, vb], "occlusion" if brk.kind == "jump" else "wall"
@@ -570,6 +607,7 @@ def floor_plan(
     camera_height_m: float,
     corner: np.ndarray | None = None,
     ceil_lat: np.ndarray | None = None,
+    sigma: np.ndarray | None = None,
     options: FloorPlanOptions | None = None,
     **overrides: Any,
 ) -> FloorPlan:
@@ -581,6 +619,8 @@ def floor_plan(
         corner: ``(W,)`` the corner head's corner-ness per column in ``[0, 1]``, or ``None``
             (then the corners come from the split loop alone).
         ceil_lat: ``(W,)`` ceiling-boundary latitude per column, for the ceiling height.
+        sigma: ``(W,)`` standard deviation of ``floor_lat`` (radians), e.g. the initial
+            stage's; it widens the fit tolerances where the boundary is uncertain.
         options: the :class:`FloorPlanOptions`; ``overrides`` replace single fields
             (``floor_plan(..., manhattan=True)``).
 
@@ -598,10 +638,10 @@ def floor_plan(
         raise ValueError(f"a floor plan needs at least 16 columns, got {w}")
     if not camera_height_m > 0:
         raise ValueError(f"camera height must be positive, got {camera_height_m}")
-    for name, arr in (("corner", corner), ("ceil_lat", ceil_lat)):
+    for name, arr in (("corner", corner), ("ceil_lat", ceil_lat), ("sigma", sigma)):
         if arr is not None and np.asarray(arr).size != w:
             raise ValueError(f"{name} has {np.asarray(arr).size} columns, floor_lat has {w}")
-    cols = _Columns(lat, camera_height_m)
+    cols = _Columns(lat, camera_height_m, opts, sigma)
     ceiling = (estimate_ceiling_height_m(lat, np.asarray(ceil_lat, np.float64).ravel(), camera_height_m)
                if ceil_lat is not None else math.nan)
 

@@ -95,7 +95,7 @@ class LayoutPrediction:
         """The simplified floor plan (:func:`u2rle.floorplan.floor_plan`) of this prediction."""
         if self.floor_plan is None or self.floor_plan.manhattan != manhattan:
             self.floor_plan = floor_plan(self.floor_lat, self.camera_height_m, corner=self.corner,
-                                         ceil_lat=self.ceil_lat, manhattan=manhattan)
+                                         ceil_lat=self.ceil_lat, sigma=self.sigma, manhattan=manhattan)
         return self.floor_plan
 
     def to_json(self) -> dict[str, Any]:
