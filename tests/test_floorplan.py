@@ -163,3 +163,25 @@ def test_zind_visible_layouts(zind_root):
         assert plan.ceiling_height_m == pytest.approx(s.ceiling_height_m, rel=1e-6)
     assert abs(np.mean(diffs)) < 0.5 and min(diffs) > -2.0
     assert np.mean(np.abs(counts) <= 1) >= 0.8
+
+
+def test_sigma_widens_the_tolerance_for_uncertain_boundaries():
+    width = 512
+    room = np.array([[-2.0, -1.0], [3.0, -1.0], [3.0, 2.5], [-2.0, 2.5]])
+    floor, _, corner = _columns(room, width)
+    rng = np.random.default_rng(1)
+    px = np.pi / (width / 2)
+    wiggle = np.convolve(np.pad(rng.normal(size=width), 8, mode="wrap"), np.ones(17) / 17, "valid")
+    noisy = floor + 1.5 * px * wiggle / wiggle.std()  # a boundary off by 1.5 px (std), smoothly
+    blind = floor_plan(noisy, CAM_H, corner=corner)
+    aware = floor_plan(noisy, CAM_H, corner=corner, sigma=np.full(width, 1.5 * px))
+    assert blind.n_corners > 6  # 1 px of tolerance follows the wiggles
+    assert aware.n_corners == 4  # 2.5 sigma of tolerance does not
+    assert _match(aware.vertices_m, room).max() < 0.25  # 1.5 px is 0.19 m at the far corners (3.9 m away)
+    raw_area = abs(g.polygon_area(g.boundary_to_polygon(noisy, CAM_H)))
+    assert aware.area_m2 == pytest.approx(raw_area, rel=0.03)  # the plan keeps the boundary's area
+    assert aware.area_m2 == pytest.approx(17.5, rel=0.06)  # which the noise has moved a little
+    # an absurd sigma widens the tolerance no further than 4 px (the default cap), i.e. as 1.6 px would
+    capped = floor_plan(noisy, CAM_H, corner=corner, sigma=np.full(width, 1.0))
+    at_cap = floor_plan(noisy, CAM_H, corner=corner, sigma=np.full(width, 4.0 / 2.5 * px))
+    np.testing.assert_allclose(capped.vertices_m, at_cap.vertices_m)

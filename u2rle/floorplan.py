@@ -319,15 +319,18 @@ def _peaks(corner: np.ndarray, threshold: float, radius: int) -> list[tuple[floa
 def _jumps(cols: _Columns, ratio: float, min_m: float) -> list[float]:
     """Break positions ``c + 0.5`` between neighbouring columns with a depth step.
 
-    A step is a depth ratio above ``ratio`` (and a difference above ``min_m``) that is
-    more than twice the log-ratio of both neighbouring pairs of columns.
+    A step is a depth ratio above ``ratio`` (and a difference above ``min_m``, and a log-ratio
+    above the two columns' relative depth tolerances together) that is more than twice the
+    log-ratio of both neighbouring pairs of columns.
     """
     d = cols.depth
     nxt = np.roll(d, -1)
     lr = np.abs(np.log(nxt / d))  # (W,) between column i and i + 1 (depths are clipped to > 0)
     # a step, not the steady growth of depth along a wall seen at a grazing angle
     isolated = lr > 2.0 * np.maximum(np.roll(lr, 1), np.roll(lr, -1))
-    step = (lr > math.log(ratio)) & (np.abs(nxt - d) > min_m) & isolated
+    # and larger than the two columns' depth tolerances together (an uncertain boundary's steps are noise)
+    step = (lr > np.maximum(math.log(ratio), cols.tol_rel + np.roll(cols.tol_rel, -1))) & (np.abs(nxt - d) > min_m)
+    step &= isolated
     return [float(i) + 0.5 for i in np.flatnonzero(step)]
 
 
