@@ -231,7 +231,7 @@ class _Line:
 
     @property
     def direction(self) -> np.ndarray:
-        """Unit direction, counter-clockwise around the camera (``(-n_y, n_x)`` rotated)."""
+        """Unit direction ``(-n_y, n_x)``: the normal turned by +90 degrees, counter-clockwise around the camera."""
         return np.array([-self.n[1], self.n[0]])
 
 

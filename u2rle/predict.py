@@ -11,7 +11,7 @@ columns marked in red ticks at the bottom, merged columns in orange) and
 truth when ``--gt`` gives a label). The JSON's ``"floor_plan"`` is the simplified floor
 plan of :mod:`u2rle.floorplan` (corners, walls, area, perimeter, heights; ``--manhattan``
 snaps the walls that are near right angles); ``--export geojson,glb,obj`` also writes
-``NAME.geojson``, ``NAME.glb`` and ``NAME.obj`` (+ ``NAME.mtl``, ``NAME_texture.png``), see
+``NAME.geojson``, ``NAME.glb`` and ``NAME.obj`` (+ ``NAME.mtl``, ``NAME_texture.jpeg``), see
 :mod:`u2rle.export`. A single panorama has no scale: distances assume the
 camera height given (default 1.6 m). Without ``--refine`` the initial stage alone is used.
 An image that cannot be read or is not 2:1 is reported and skipped; the exit code is 1
