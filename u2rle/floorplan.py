@@ -343,6 +343,7 @@ class _Builder:
         w = cols.w
         self.margin = max(1.0, w * opts.corner_margin_frac)
         self.slack = max(3.0, w * opts.corner_slack_frac)
+        self._spans: dict[tuple, tuple[np.ndarray, _Line | None, bool, float]] = {}
 
     # -- segments ---------------------------------------------------------------
     def _margin(self, b: _Break) -> float:
@@ -363,6 +364,19 @@ class _Builder:
         n = len(breaks)
         return [self.columns_between(breaks[k], breaks[(k + 1) % n], same=(n == 1)) for k in range(n)]
 
+    def span(self, a: _Break, b: _Break, same: bool = False) -> tuple[np.ndarray, _Line | None, bool, float]:
+        """``(columns, their line or None if too few, within tolerance, worst ratio)`` from ``a`` to ``b``
+        (cached: the loop asks for the same spans again and again)."""
+        key = (a.pos, a.kind, b.pos, b.kind, same)
+        if key not in self._spans:
+            idx = self.columns_between(a, b, same)
+            if len(idx) < _MIN_FIT_COLUMNS:
+                self._spans[key] = (idx, None, False, math.inf)
+            else:
+                line = self.cols.fit(idx)
+                self._spans[key] = (idx, line, *self.tolerance_ok(idx, line))
+        return self._spans[key]
+
     def tolerance_ok(self, idx: np.ndarray, line: _Line) -> tuple[bool, float]:
         """Whether the line fits every column of ``idx`` within both of its tolerances;
         returns ``(ok, the worst ratio residual / tolerance)``."""
@@ -379,22 +393,23 @@ class _Builder:
             breaks = [_Break(float(np.argmax(cols.depth)), "split", 0.0)]
         breaks = sorted(breaks, key=lambda b: b.pos)
         for _ in range(4 * self.opts.max_walls + 4 * len(breaks)):
-            segs = self.segments(breaks)
+            n = len(breaks)
+            spans = [self.span(breaks[k], breaks[(k + 1) % n], same=(n == 1)) for k in range(n)]
+            segs = [sp[0] for sp in spans]
             # 1. a wall too short to fit: drop the weaker of its two breaks
-            short = [k for k, s in enumerate(segs) if len(s) < _MIN_FIT_COLUMNS]
-            if short and len(breaks) > 1:
+            short = [k for k, sp in enumerate(spans) if sp[1] is None]
+            if short and n > 1:
                 k = short[0]
-                a, b = k, (k + 1) % len(breaks)
+                a, b = k, (k + 1) % n
                 drop = a if self._rank(breaks[a]) < self._rank(breaks[b]) else b
                 breaks.pop(drop)
                 continue
-            lines = [cols.fit(s) for s in segs]
+            lines = [sp[1] for sp in spans]
             # 2. split the worst wall that misses its tolerance
             worst_k, worst_r = -1, 1.0
-            if len(breaks) < self.opts.max_walls:
-                for k, (s, ln) in enumerate(zip(segs, lines, strict=True)):
-                    ok, r = self.tolerance_ok(s, ln)
-                    if not ok and r > worst_r and self._split_at(breaks, k, s) is not None:
+            if n < self.opts.max_walls:
+                for k, (seg, _, ok, r) in enumerate(spans):
+                    if not ok and r > worst_r and self._split_at(breaks, k, seg) is not None:
                         worst_k, worst_r = k, r
             if worst_k >= 0:
                 pos = self._split_at(breaks, worst_k, segs[worst_k])
@@ -402,16 +417,11 @@ class _Builder:
                 breaks.sort(key=lambda b: b.pos)
                 continue
             # 3. merge the pair of walls that one line fits best
-            if len(breaks) > 3:
+            if n > 3:
                 best, best_r = -1, math.inf
-                n = len(breaks)
                 for k in range(n):
-                    prev_b, next_b = breaks[(k - 1) % n], breaks[(k + 1) % n]
-                    idx = self.columns_between(prev_b, next_b)
-                    if len(idx) < _MIN_FIT_COLUMNS:
-                        continue
-                    ok, r = self.tolerance_ok(idx, cols.fit(idx))
-                    if ok and r < best_r:
+                    _, line, ok, r = self.span(breaks[(k - 1) % n], breaks[(k + 1) % n])
+                    if line is not None and ok and r < best_r:
                         best, best_r = k, r
                 if best >= 0:
                     breaks.pop(best)
