@@ -261,7 +261,8 @@ def main(argv: list[str] | None = None) -> int:
         "Regenerate with `python benchmarks/floorplan.py` (exact inputs, seconds)"
         + (" and the `--model` options below" if models else "") + ". Method: `u2rle/floorplan.py` (corner-head "
         "peaks and depth steps as breaks, a weighted line per wall, split and merge with a tolerance of 1 px and "
-        "2 % of depth, corners where neighbouring wall lines meet, radial edges at occlusions; no right-angle "
+        "2 % of depth, widened to 2.5 sigma (at most 4 px) where the initial stage's sigma is given, corners "
+        "where neighbouring wall lines meet, radial edges at occlusions; no right-angle "
         "assumption).",
         "",
         f"Data: the ZInD sample, every pano taken inside its room ({len(every)} panos: `selection=all`, non-flat "
