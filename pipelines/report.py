@@ -50,6 +50,7 @@ import numpy as np
 
 from u2rle.merge import PolicySearchResult
 from u2rle.metrics import N_DEPTH_BINS
+from u2rle.objectives import OBJECTIVES
 from u2rle.plots import plot_depth_error, plot_policy_heatmap
 from u2rle.tables import PAPER_TABLES_ENV, load_paper_tables, paper_table
 
@@ -62,8 +63,6 @@ MAX_CURVES = 12  # error-vs-depth lines per figure (the best trials); more make 
 LOG_AXIS_RATIO = 100.0  # a positive parameter spanning this factor or more gets a log axis
 MISSING = "–"  # shown for a missing or NaN value
 FIG_DPI = 120
-# objective metric -> direction, when the parent run does not record ``search.mode``
-HIGHER_IS_BETTER = {"iou2d", "iou3d"}
 SCALAR_COLUMNS = (  # (metric key without prefix, header, scale, digits)
     ("depth_err_mean", "depth err (m)", 1.0, 4),
     ("far_depth_err", "far depth err (m)", 1.0, 4),
@@ -565,13 +564,10 @@ class _Context:
 
 
 def _direction(parent: _Run | None, trials: list[_Run]) -> tuple[str, bool]:
-    """(objective metric name, higher is better)."""
-    name = next((t.params["merge.objective"] for t in trials if "merge.objective" in t.params),
-                "depth_err_mean")
-    mode = parent.params.get("search.mode") if parent is not None else None
-    if mode in ("min", "max"):
-        return name, mode == "max"
-    return name, name in HIGHER_IS_BETTER
+    """(objective metric name, higher is better): the direction from the objective registry."""
+    name = (parent.params.get("search.objective") if parent is not None else None) or next(
+        (t.params["merge.objective"] for t in trials if "merge.objective" in t.params), "depth_err_mean")
+    return name, OBJECTIVES[name].higher_is_better if name in OBJECTIVES else False
 
 
 def _ranked(trials: list[_Run], higher_is_better: bool) -> list[_Run]:
