@@ -13,6 +13,26 @@ factor 1/W against the paper, which keeps the loss scale (and so the learning ra
 independent of the image resolution and leaves the ratios between terms (lambda, nu)
 exactly the paper's. A sample with no valid column contributes 0.
 
+Refinement-stage floor terms (``floor_weight``), per valid column i, ``h`` the camera
+height (metres), ``d_i`` the ground-truth horizontal wall distance (metres), ``y`` the floor
+latitude (radians):
+
+* ``"depth"`` (the paper, eq. 8): ``|y^_i - y_i| * d_i``.
+* ``"depth2"`` (ours): ``|y^_i - y_i| * (d_i^2 + h^2) / h``. The weight is ``|dd/dy|`` of
+  ``d = h / tan(-y)``, the depth error one radian of latitude makes at distance ``d``, so
+  the term is the first-order depth error in metres: near walls no longer dominate per
+  metre of depth error (the paper's weight grows like ``d``, the error like ``d^2``).
+* ``"metric"`` (ours): ``rho(D(y^_i) - min(d_i, D_max))``, the floor boundary projected to
+  depth, ``D(y) = h / tan(-y)`` clipped at ``D_max = floor_max_depth`` (default 20 m, continued
+  linearly past it so that a boundary at or above the horizon still gets a gradient, see
+  :func:`floor_lat_to_depth_clipped`), and ``rho`` the Huber penalty with threshold
+  ``floor_delta`` (default 0.5 m; ``rho(e) = e^2 / (2 delta)`` for ``|e| < delta``, else
+  ``|e| - delta / 2``). Its gradient per column is bounded by ``|dD/dy|``.
+
+``distance_aware=False`` is the paper's ablation "without distance-aware loss": plain L1
+floor + ``lam`` corner + ceiling, no depth term; ``distance_aware=True, nu=0`` is
+"depth-weighted floor only".
+
 Numerics. Everything is computed in float32, also when ``pred`` comes from bf16
 autocast. Invalid columns are replaced before any arithmetic, so NaN / inf garbage there
 cannot leak into the loss or its gradient; sigma is clamped at :data:`SIGMA_EPS` and the
@@ -34,6 +54,10 @@ SIGMA_EPS = 1e-4
 NLL_MAX_RESIDUAL = 1e3
 
 FLOOR_LOSSES = ("nll", "l1")
+# refinement-stage floor terms (module docstring): the paper's, then ours
+FLOOR_WEIGHTS = ("depth", "depth2", "metric")
+DEFAULT_FLOOR_MAX_DEPTH_M = 20.0  # "metric": depths clipped here
+DEFAULT_FLOOR_DELTA_M = 0.5  # "metric": Huber threshold
 
 
 def _get(d: Mapping[str, torch.Tensor], key: str, which: str) -> torch.Tensor:
@@ -121,34 +145,102 @@ def initial_loss(
     return total, {k: v.detach() for k, v in parts.items()}
 
 
+def _camera_height(target: Mapping[str, torch.Tensor], like: torch.Tensor) -> torch.Tensor:
+    """``(B, 1)`` float32 camera height (metres) from ``target["camera_height"]`` (``(B,)`` or ``()``)."""
+    if "camera_height" not in target:
+        raise KeyError(f"target has no 'camera_height' entry (has {sorted(target)}); "
+                       "floor_weight 'depth2' and 'metric' need the camera height in metres")
+    h = target["camera_height"].float().reshape(-1, 1)
+    if h.shape[0] not in (1, like.shape[0]):
+        raise ValueError(f"target['camera_height'] has {h.shape[0]} entries for a batch of {like.shape[0]}")
+    if not bool(torch.all(h > 0)):
+        raise ValueError("target['camera_height'] must be positive (metres)")
+    return h.expand(like.shape[0], 1)
+
+
+def floor_lat_to_depth_clipped(lat: torch.Tensor, h: torch.Tensor, max_depth: float) -> torch.Tensor:
+    """Floor latitude -> horizontal depth ``h / tan(-lat)``, clipped at ``max_depth``, differentiable.
+
+    Shapes: ``lat`` ``(B, W)`` (radians, negative below the horizon), ``h`` ``(B, 1)``
+    (metres). Below ``lat_min = -atan(h / max_depth)`` (a nearer wall) this is the exact
+    projection; at or above it (a wall at or beyond ``max_depth``, the horizon or above)
+    it continues linearly with the slope at ``lat_min``, so a prediction beyond the clip
+    still gets a finite gradient pointing back towards the floor (no dead zone, no inf).
+    """
+    a_min = torch.atan(h / max_depth)  # (B, 1) smallest depression angle, radians
+    a = -lat
+    a_c = torch.maximum(a, a_min)
+    d = h / torch.tan(a_c)
+    slope = (h / torch.sin(a_min) ** 2)  # |d d / d a| at a_min
+    return torch.where(a >= a_min, d, max_depth + slope * (a_min - a))
+
+
+def _robust(err: torch.Tensor, delta: float) -> torch.Tensor:
+    """Huber-like penalty of an error in metres: ``e^2 / (2 delta)`` below ``delta``, ``|e| - delta/2`` above.
+
+    Its gradient is bounded by 1 (per metre); ``delta = 0`` is plain L1.
+    """
+    a = err.abs()
+    if delta <= 0:
+        return a
+    return torch.where(a < delta, 0.5 * a * a / delta, a - 0.5 * delta)
+
+
 def refine_loss(
     pred: Mapping[str, torch.Tensor],
     target: Mapping[str, torch.Tensor],
     lam: float = 10.0,
     nu: float = 5.0,
     distance_aware: bool = True,
+    floor_weight: str = "depth",
+    floor_max_depth: float = DEFAULT_FLOOR_MAX_DEPTH_M,
+    floor_delta: float = DEFAULT_FLOOR_DELTA_M,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Refinement-stage loss: ``sum |y^ - y| d + nu sum |d^ - d| + lam L1_corner + L1_ceil`` (eq. 9).
+    """Refinement-stage loss (eq. 9 and the variants of the module docstring).
+
+    ``distance_aware=True``: ``L = L_floor + nu L1_depth + lam L1_corner + L1_ceil`` with
+    ``L_floor`` chosen by ``floor_weight`` (``"depth"``: the paper's ``|y^ - y| d``;
+    ``"depth2"`` and ``"metric"``: ours). ``distance_aware=False`` (the paper's ablation
+    "without distance-aware loss"): ``L = L1_floor + lam L1_corner + L1_ceil`` with no depth
+    term (``nu`` and ``floor_weight`` unused). "Depth-weighted floor only" is
+    ``distance_aware=True, nu=0``.
 
     Args:
-        pred, target: see the module docstring.
+        pred, target: see the module docstring; ``"depth2"`` and ``"metric"`` also need
+            ``target["camera_height"]`` (``(B,)``, metres).
         lam: weight of the corner term (paper: 10).
-        nu: weight of the depth term (paper: 5).
-        distance_aware: weight the floor L1 by the ground-truth depth d (metres, eq. 8).
-            False gives the plain L1 floor term (the ablation); the depth term keeps its
-            weight nu (pass ``nu=1.0`` as well for a fully HorizonNet-like loss).
+        nu: weight of the depth-head term (paper: 5).
+        distance_aware: the paper's distance-aware loss (eqs. 7 and 8), or plain L1.
+        floor_weight: one of :data:`FLOOR_WEIGHTS`.
+        floor_max_depth: ``"metric"``: depths clipped here (metres).
+        floor_delta: ``"metric"``: Huber threshold (metres; 0 = L1).
 
     Returns:
-        ``(total, parts)``: the scalar loss, and the unweighted terms ``floor`` (depth-weighted
-        when ``distance_aware``), ``ceil``, ``depth``, ``corner`` (detached, for logging).
+        ``(total, parts)``: the scalar loss, and the unweighted terms ``floor`` (as used in
+        the total), ``ceil``, ``depth``, ``corner`` (detached, for logging).
     """
+    if floor_weight not in FLOOR_WEIGHTS:
+        raise ValueError(f"floor_weight must be one of {FLOOR_WEIGHTS}, got {floor_weight!r}")
+    if not floor_max_depth > 0 or floor_delta < 0:
+        raise ValueError(f"floor_max_depth must be > 0 and floor_delta >= 0, got {floor_max_depth}, {floor_delta}")
     valid = _valid_mask(target, _get(target, "floor", "target"))
-    if distance_aware:
+    if not distance_aware:
+        floor = _l1(pred, target, "floor", valid)
+    else:
         y_hat, y = _pair(pred, target, "floor", valid)
         _, d = _pair(pred, target, "depth", valid)
-        floor = _reduce((y_hat - y).abs() * d.clamp(min=0.0), valid)
-    else:
-        floor = _l1(pred, target, "floor", valid)
+        d = d.clamp(min=0.0)
+        if floor_weight == "depth":
+            per_col = (y_hat - y).abs() * d
+        elif floor_weight == "depth2":
+            h = _camera_height(target, y)
+            per_col = (y_hat - y).abs() * (d * d + h * h) / h
+        else:  # metric
+            h = _camera_height(target, y)
+            d_hat = floor_lat_to_depth_clipped(y_hat, h, floor_max_depth)
+            per_col = _robust(d_hat - d.clamp(max=floor_max_depth), floor_delta)
+        floor = _reduce(per_col, valid)
     parts = {"floor": floor, **_l1_terms(pred, target, valid)}
-    total = parts["floor"] + nu * parts["depth"] + lam * parts["corner"] + parts["ceil"]
+    depth_weight = nu if distance_aware else 0.0
+    total = parts["floor"] + depth_weight * parts["depth"] + lam * parts["corner"] + parts["ceil"]
     return total, {k: v.detach() for k, v in parts.items()}

@@ -38,7 +38,13 @@ from u2rle.config import from_dict, save_config, to_dict
 from u2rle.data import open_spec
 from u2rle.data.augment import AugmentConfig
 from u2rle.data.targets import LayoutTargets
-from u2rle.losses import initial_loss, refine_loss
+from u2rle.losses import (
+    DEFAULT_FLOOR_DELTA_M,
+    DEFAULT_FLOOR_MAX_DEPTH_M,
+    FLOOR_WEIGHTS,
+    initial_loss,
+    refine_loss,
+)
 from u2rle.model import ModelConfig, build_model, load_backbone_weights
 from u2rle.runtime import autocast_context, code_revision, resolve_device, seed_everything
 
@@ -58,6 +64,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = 1
+INIT_SCOPES = ("all", "shared")
 
 
 # --------------------------------------------------------------------------------------
@@ -69,7 +76,13 @@ class LossConfig:
 
     ``floor_loss``: ``"nll"`` (the initial stage's uncertainty loss) or ``"l1"`` (the
     "without uncertainty" ablation). ``distance_aware``: the refinement stage's
-    depth-weighted floor loss, or plain L1 (ablation). Unused switches are ignored by
+    distance-aware loss (depth-weighted floor term + ``nu`` L1 depth, the paper), or
+    ``false``: plain L1 floor + ``lam`` corner + ceiling, no depth term (the paper's
+    ablation; "depth-weighted floor only" is ``distance_aware: true, nu: 0``).
+    ``floor_weight`` (refinement, when distance-aware): ``"depth"`` (the paper's
+    ``|y^ - y| d``), ``"depth2"`` (ours, ``|y^ - y| (d^2 + h^2) / h``) or ``"metric"`` (ours,
+    Huber in metres of the projected boundary, with ``floor_max_depth`` and
+    ``floor_delta``); equations in :mod:`u2rle.losses`. Unused switches are ignored by
     the other stage.
     """
 
@@ -77,12 +90,20 @@ class LossConfig:
     nu: float = 5.0
     floor_loss: str = "nll"
     distance_aware: bool = True
+    floor_weight: str = "depth"
+    floor_max_depth: float = DEFAULT_FLOOR_MAX_DEPTH_M
+    floor_delta: float = DEFAULT_FLOOR_DELTA_M
 
     def __post_init__(self) -> None:
         if self.floor_loss not in ("nll", "l1"):
             raise ValueError(f"floor_loss must be 'nll' or 'l1', got {self.floor_loss!r}")
         if self.lam < 0 or self.nu < 0:
             raise ValueError("lam and nu must be non-negative")
+        if self.floor_weight not in FLOOR_WEIGHTS:
+            raise ValueError(f"floor_weight must be one of {FLOOR_WEIGHTS}, got {self.floor_weight!r}")
+        if not self.floor_max_depth > 0 or self.floor_delta < 0:
+            raise ValueError(f"floor_max_depth must be > 0 and floor_delta >= 0, got "
+                             f"{self.floor_max_depth}, {self.floor_delta}")
 
 
 @dataclass(frozen=True)
@@ -143,8 +164,13 @@ class TrainConfig:
     ``horizonnet:PATH``); the train split is opened with ``split=train`` and, when
     ``val_data`` is empty, validation uses the same spec with ``split=val``.
     ``backbone_weights``: a local torchvision ImageNet ResNet state dict for the encoder.
-    ``init_checkpoint``: a u2rle checkpoint of the same stage and architecture to start
-    from (fine-tuning, e.g. synthetic -> ZInD); the optimiser starts fresh.
+    ``init_checkpoint``: a u2rle checkpoint to start from; the optimiser starts fresh.
+    ``init_scope``: ``"all"`` (the checkpoint must have this run's stage and
+    architecture; fine-tuning, e.g. synthetic -> ZInD) or ``"shared"`` (a checkpoint of
+    either stage: every tensor whose name and shape match is loaded, e.g. the encoder,
+    compression, LSTM and the floor / ceiling / depth / corner heads of the initial stage
+    into a refinement stage; the rest, such as the initial stage's sigma head, is skipped;
+    what was loaded and skipped is logged).
     """
 
     stage: str = "initial"
@@ -165,6 +191,7 @@ class TrainConfig:
     select_metric: str = "depth_err_mean"
     backbone_weights: str | None = None
     init_checkpoint: str | None = None
+    init_scope: str = "all"
     log_every: int = 10
 
     def __post_init__(self) -> None:
@@ -178,6 +205,8 @@ class TrainConfig:
             raise ValueError(f"precision must be 'fp32', 'bf16' or 'fp16', got {self.precision!r}")
         if self.workers < 0:
             raise ValueError("workers must be >= 0")
+        if self.init_scope not in INIT_SCOPES:
+            raise ValueError(f"init_scope must be one of {INIT_SCOPES}, got {self.init_scope!r}")
 
     def identity(self) -> dict[str, Any]:
         """The fields that determine the trained weights (not where or how fast)."""
@@ -283,10 +312,16 @@ def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu") 
     return model.to(device).eval(), ckpt
 
 
-def _init_from(model: torch.nn.Module, cfg: TrainConfig) -> None:
-    """Load a same-architecture checkpoint's weights into ``model`` (fine-tuning)."""
+def _init_from(model: torch.nn.Module, cfg: TrainConfig) -> dict[str, list[str]]:
+    """Load ``cfg.init_checkpoint``'s weights into ``model`` (see ``TrainConfig.init_scope``).
+
+    Returns ``{"loaded": [...], "skipped": [...]}`` (parameter / buffer names; ``skipped``
+    are the model's tensors left at their fresh initialisation, each with the reason).
+    """
     path = cfg.init_checkpoint
     ckpt = load_checkpoint(path)
+    if cfg.init_scope == "shared":
+        return _init_shared(model, ckpt, str(path))
     theirs = from_dict(ModelConfig, ckpt["model_config"], f"{path}: model_config")
     if theirs != cfg.model:
         diff = {k: (v, getattr(cfg.model, k)) for k, v in to_dict(theirs).items() if getattr(cfg.model, k) != v}
@@ -294,6 +329,63 @@ def _init_from(model: torch.nn.Module, cfg: TrainConfig) -> None:
                          f"{{field: (checkpoint, run)}} = {diff}")
     model.load_state_dict(ckpt["state_dict"])
     log.info("initialised from %s", path)
+    return {"loaded": sorted(ckpt["state_dict"]), "skipped": []}
+
+
+def _head_rows(mine: torch.Tensor, theirs: torch.Tensor, my_cfg: ModelConfig, their_cfg: ModelConfig
+               ) -> tuple[torch.Tensor | None, list[str]]:
+    """``mine`` with the rows of every head output shared with ``theirs`` copied over.
+
+    Returns ``(tensor, outputs left fresh)``, or ``(None, [])`` when the layers are not
+    compatible (different ``step_cols`` or input width).
+    """
+    sc = my_cfg.step_cols
+    if their_cfg.step_cols != sc or mine.shape[1:] != theirs.shape[1:] \
+            or theirs.shape[0] != len(their_cfg.outputs) * sc or mine.shape[0] != len(my_cfg.outputs) * sc:
+        return None, []
+    out, missing = mine.clone(), []
+    for k, name in enumerate(my_cfg.outputs):
+        if name in their_cfg.outputs:
+            j = their_cfg.outputs.index(name)
+            out[k * sc:(k + 1) * sc] = theirs[j * sc:(j + 1) * sc]
+        else:
+            missing.append(name)
+    return out, missing
+
+
+def _init_shared(model: torch.nn.Module, ckpt: dict[str, Any], path: str) -> dict[str, list[str]]:
+    """Load every tensor of ``ckpt`` whose name and shape match ``model``'s (cross-stage warm start)."""
+    theirs: dict[str, torch.Tensor] = ckpt["state_dict"]
+    mine = model.state_dict()
+    their_cfg = from_dict(ModelConfig, ckpt["model_config"], f"{path}: model_config")
+    load, skipped = {}, []
+    for name, t in mine.items():
+        src = theirs.get(name)
+        if name in ("heads.weight", "heads.bias") and src is not None and tuple(src.shape) != tuple(t.shape):
+            # the heads are one linear layer, output-major (K outputs x step_cols rows):
+            # copy the rows of the outputs both stages have (floor, ceil, depth, corner)
+            rows, missing = _head_rows(t, src, model.config, their_cfg)
+            if rows is not None:
+                load[name] = rows
+                skipped.extend(f"{name}[{o}] (output not in checkpoint)" for o in missing)
+                continue
+        if src is None:
+            skipped.append(f"{name} (not in checkpoint)")
+        elif tuple(src.shape) != tuple(t.shape):
+            skipped.append(f"{name} (shape {tuple(src.shape)} != {tuple(t.shape)})")
+        else:
+            load[name] = src
+    unused = sorted(set(theirs) - set(mine))
+    if not load:
+        raise ValueError(f"{path}: init_scope 'shared' found no tensor with a matching name and shape "
+                         f"(checkpoint has {len(theirs)}, model {len(mine)})")
+    model.load_state_dict(load, strict=False)
+    n_load = sum(int(v.numel()) for v in load.values())
+    n_all = sum(int(v.numel()) for v in mine.values())
+    log.info("initialised %d of %d tensors (%.1f %% of the values) from %s (stage %s); "
+             "left fresh: %s; checkpoint tensors unused: %s", len(load), len(mine), 100.0 * n_load / max(1, n_all),
+             path, ckpt.get("config", {}).get("stage", "?"), skipped or "none", unused or "none")
+    return {"loaded": sorted(load), "skipped": skipped, "unused": unused}
 
 
 def _jsonable(obj: Any) -> Any:
@@ -350,7 +442,9 @@ def _to_device(batch: dict[str, torch.Tensor], device: torch.device, channels_la
 def _loss(cfg: TrainConfig, pred: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]):
     if cfg.stage == "initial":
         return initial_loss(pred, batch, lam=cfg.loss.lam, floor_loss=cfg.loss.floor_loss)
-    return refine_loss(pred, batch, lam=cfg.loss.lam, nu=cfg.loss.nu, distance_aware=cfg.loss.distance_aware)
+    return refine_loss(pred, batch, lam=cfg.loss.lam, nu=cfg.loss.nu, distance_aware=cfg.loss.distance_aware,
+                       floor_weight=cfg.loss.floor_weight, floor_max_depth=cfg.loss.floor_max_depth,
+                       floor_delta=cfg.loss.floor_delta)
 
 
 def _lr_at(cfg: OptimConfig, step: int, total: int) -> float:

@@ -83,6 +83,7 @@ GRID_M = 0.05  # room coordinates are snapped to this grid before rotation
 MANHATTAN_TOL_DEG = 2.0
 CAMERA_HEIGHT_M = (1.2, 1.7)
 CEILING_HEIGHT_M = (2.3, 3.5)
+FAR_DRAW_STREAM = 7  # the far_frac draw's own random stream (see SyntheticDataset.room_profile)
 ROOM_CACHE_SIZE = 4096  # generated rooms kept per dataset object (a few kB each)
 
 
@@ -626,9 +627,12 @@ class SyntheticDataset(SampleList):
         cache_dir: str | None,
         degrade: bool,
         room_types: tuple[str, ...] | None,
+        far_frac: float = 0.0,
     ) -> None:
-        super().__init__((), description=f"synthetic {profile} {split} seed={seed}")
+        super().__init__((), description=f"synthetic {profile} {split} seed={seed}"
+                         + (f" far_frac={far_frac:g}" if far_frac else ""))
         self.n, self.seed, self.profile, self.split = n, seed, profile, split
+        self.far_frac = float(far_frac)
         self.stream = STREAMS[split]
         self.furniture, self.cache_dir, self.degrade, self.room_types = (
             furniture,
@@ -655,12 +659,21 @@ class SyntheticDataset(SampleList):
         hit = self._rooms.get(index)
         if hit is None:
             rng = np.random.default_rng([self.seed, self.stream, index])
-            hit = generate_room(rng, self.profile, self.furniture, self.room_types)
+            hit = generate_room(rng, self.room_profile(index), self.furniture, self.room_types)
             if len(self._rooms) >= ROOM_CACHE_SIZE:
                 self._rooms.pop(next(iter(self._rooms)))
             self._rooms[index] = hit
         room, meta = hit
         return room, dict(meta, furniture=list(meta["furniture"]))
+
+    def room_profile(self, index: int) -> str:
+        """The profile room ``index`` is drawn from: ``"far"`` for a ``far_frac`` share of the
+        indices (a draw of its own, ``default_rng([seed, stream, index, FAR_DRAW_STREAM])``,
+        so the rooms themselves are those of the plain profiles), else ``profile``."""
+        if self.far_frac <= 0:
+            return self.profile
+        u = np.random.default_rng([self.seed, self.stream, index, FAR_DRAW_STREAM]).random()
+        return "far" if u < self.far_frac else self.profile
 
     def __getitem__(self, index):  # type: ignore[override]
         if isinstance(index, slice):
@@ -676,7 +689,7 @@ class SyntheticDataset(SampleList):
             "seed": self.seed,
             "stream": self.stream,
             "index": i,
-            "profile": self.profile,
+            "profile": meta["profile"],
             "furniture": self.furniture,
             "degrade": self.degrade,
             "room_types": list(self.room_types) if self.room_types else None,
@@ -706,6 +719,7 @@ def open_synthetic(
     cache_dir: str | Path | None = None,
     degrade: bool = True,
     room_types: Sequence[str] | str | None = None,
+    far_frac: float = 0.0,
 ) -> SyntheticDataset:
     """The synthetic dataset (lazy).
 
@@ -720,6 +734,10 @@ def open_synthetic(
             the width and the renderer version).
         degrade: apply the camera model (noise, blur, JPEG, nadir shadow).
         room_types: restrict the mix to these types (a sequence, or a string joined by ``+``).
+        far_frac: draw this fraction of the rooms (in every split) from the ``"far"``
+            profile instead of ``profile``, chosen per index by a draw of its own (so
+            ``far_frac=0`` gives exactly the plain profile's rooms and a far room is the
+            ``"far"`` profile's room of the same index); ``meta["profile"]`` says which.
     """
     if not isinstance(n, (int, np.integer)) or n < 0:
         raise ValueError(f"n must be a non-negative integer, got {n!r}")
@@ -735,6 +753,8 @@ def open_synthetic(
         bad = [t for t in room_types if t not in ROOM_TYPES]
         if bad or not room_types:
             raise ValueError(f"unknown room types {bad or room_types}; choose from {', '.join(ROOM_TYPES)}")
+    if isinstance(far_frac, bool) or not isinstance(far_frac, (int, float)) or not 0.0 <= far_frac <= 1.0:
+        raise ValueError(f"far_frac must be a number in [0, 1], got {far_frac!r}")
     size = {"train": n, "val": val_size, "test": test_size}[split]
     if size is None:
         size = max(4, int(n) // 8)
@@ -747,6 +767,7 @@ def open_synthetic(
         None if cache_dir is None else str(cache_dir),
         bool(degrade),
         room_types,
+        float(far_frac),
     )
 
 

@@ -1,0 +1,377 @@
+"""The far-wall study: why the refinement stage is (not) better than the initial stage beyond 5 m.
+
+    OMP_NUM_THREADS=1 python benchmarks/farwall.py                 # train + evaluate every variant
+    OMP_NUM_THREADS=1 python benchmarks/farwall.py --only baseline,metric
+    python benchmarks/farwall.py --report                          # tables -> docs/farwall.md
+
+One initial stage is trained once and shared; each refinement variant is trained at the same
+budget (same rooms, epochs, batch, resolution) with the library's :func:`u2rle.train.train`,
+then scored on two test sets, the ``far`` profile's and the default profile's, per
+ground-truth depth bin: the initial stage, the refinement stage, the merge with the paper's
+policy (0.2 m / 5 m) and the merge with thresholds searched on the matching validation split.
+Resumable: a run's result is ``runs/farwall/results/<name>.json`` and is skipped when present;
+an interrupted training resumes from its ``last.pt``.
+
+Also measured, for the cause: per-epoch validation error per far bin on the far validation
+set (learning curves), the training-set error per bin (train vs test gap) and how many
+far columns the training data has after each variant's augmentation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from u2rle.config import load_config, to_dict  # noqa: E402
+from u2rle.data import open_spec  # noqa: E402
+from u2rle.data.targets import LayoutTargets  # noqa: E402
+from u2rle.evaluate import cached_predictions  # noqa: E402
+from u2rle.inference import evaluate_model  # noqa: E402
+from u2rle.merge import MergePolicy, search_policy  # noqa: E402
+from u2rle.metrics import N_DEPTH_BINS, depth_bin_labels, evaluate_predictions  # noqa: E402
+from u2rle.tables import paper_table  # noqa: E402
+from u2rle.train import TrainConfig, model_from_checkpoint, train  # noqa: E402
+
+log = logging.getLogger("farwall")
+
+OUT = ROOT / "runs" / "farwall"
+RENDER = "cache_dir=runs/farwall/render"  # relative to the repository root (the script runs there)
+TRAIN_N = 300
+TRAIN_DATA = f"synthetic:n={TRAIN_N},seed=0,val_size=40,test_size=10,{RENDER}"
+DEFAULT_VAL = f"{TRAIN_DATA},split=val"
+FAR_VAL = f"synthetic:n=40,seed=0,profile=far,val_size=40,split=val,{RENDER}"
+# test sets (and the validation split of the same spec, for the threshold search)
+EVAL_SETS = {
+    "far": f"synthetic:n=100,seed=11,profile=far,val_size=40,test_size=100,{RENDER}",
+    "default": f"synthetic:n=100,seed=12,val_size=40,test_size=100,{RENDER}",
+}
+SHARED = [
+    "width=256", "model.backbone=resnet18", "model.compression=cphc", "model.rnn_hidden=64", "model.rnn_layers=1",
+    "optim.batch_size=8", "optim.lr=0.0005", "workers=0", "seed=0",
+]
+EPOCHS = 10
+INITIAL = [*SHARED, "stage=initial", f'data="{TRAIN_DATA}"', f"optim.epochs={EPOCHS}", "optim.schedule=cosine"]
+INITIAL_CKPT = OUT / "stages" / "initial" / "best.pt"
+
+
+def _refine(*extra: str, data: str = TRAIN_DATA, epochs: int = EPOCHS, val: str = DEFAULT_VAL) -> list[str]:
+    """Refinement overrides; validation is the default profile's val rooms unless ``val``."""
+    return [*SHARED, "stage=refine", f'data="{data}"', f'val_data="{val}"', f"optim.epochs={epochs}", *extra]
+
+
+FAR_VAL_SELECT = ("select_metric=far_depth_err",)
+WARM = (f'init_checkpoint="{INITIAL_CKPT}"', "init_scope=shared")
+FAR40 = TRAIN_DATA.replace(",val_size", ",far_frac=0.4,val_size")
+
+# name -> (refinement overrides, what it tests, ours or the paper's)
+VARIANTS: dict[str, tuple[list[str], str]] = {
+    "baseline": (_refine(), "paper: |y^-y| d + 5 L1 depth, stretch U(1, 2.5), from scratch, constant lr"),
+    "warm": (_refine(*WARM), "ours: warm start from the initial stage (init_scope: shared)"),
+    "metric": (_refine("loss.floor_weight=metric"), "ours: floor term in metres (Huber 0.5 m, clip 20 m)"),
+    "far40": (_refine(data=FAR40), "ours: 40 % of the training rooms from the far profile (far_frac=0.4)"),
+    "combo": (_refine(*WARM, "loss.floor_weight=metric", "optim.schedule=cosine", data=FAR40),
+              "ours: warm + metric + far_frac 0.4 + cosine"),
+    "depth2": (_refine("loss.floor_weight=depth2"), "ours: |y^-y| (d^2+h^2)/h"),
+    "cosine": (_refine("optim.schedule=cosine"), "cosine learning-rate schedule"),
+    "select_far": (_refine(*FAR_VAL_SELECT, val=FAR_VAL),
+                   "checkpoint chosen on far-wall validation error (far val set)"),
+    "plain": (_refine("loss.distance_aware=false"), "paper ablation: plain L1 floor, no depth term"),
+    "stretch1": (_refine("augment.stretch_max=1.0"), "no outward stretch (k = 1)"),
+    "long_cosine": (_refine("optim.schedule=cosine", epochs=2 * EPOCHS), "twice the epochs, cosine"),
+}
+FAR_BINS = list(range(5, N_DEPTH_BINS + 1))
+NEAR_BINS = [1, 2, 3, 4]
+
+
+def _setup_logging(path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s",
+                        handlers=[logging.FileHandler(path), logging.StreamHandler()], force=True)
+
+
+def _short(metrics: dict[str, Any]) -> dict[str, Any]:
+    """The scalar metrics worth keeping (bins, counts, IoU, means)."""
+    keep = {}
+    for k, v in metrics.items():
+        if isinstance(v, (int, float)) and (k.startswith(("depth_err", "depth_count")) or k in (
+                "far_depth_err", "iou2d", "iou3d", "merged_frac", "n_columns", "depth_head_err_mean",
+                "sigma_coverage", "floor_px_err")):
+            keep[k] = float(v)
+    return keep
+
+
+def _side_curve(cfg: TrainConfig) -> tuple[str, Any]:
+    """The validation set evaluated per epoch besides the run's own (learning curves)."""
+    if cfg.val_data == FAR_VAL:
+        return "default_val", open_spec(TRAIN_DATA, split="val")
+    return "far_val", open_spec(FAR_VAL)
+
+
+def train_stage(name: str, overrides: list[str], out_dir: Path) -> Path:
+    cfg = load_config(TrainConfig, None, overrides)
+    side_name, side = _side_curve(cfg)
+    curve_path = out_dir / "curve.json"
+    curve: list[dict[str, Any]] = json.loads(curve_path.read_text()) if curve_path.is_file() else []
+
+    def report(record: dict[str, Any], _ckpt: Path) -> None:
+        model, _ = model_from_checkpoint(out_dir / "last.pt")
+        m = evaluate_model(model, side, cfg.width, batch_size=cfg.optim.batch_size)
+        curve[:] = [c for c in curve if c["epoch"] != record["epoch"]]
+        curve.append({"epoch": record["epoch"], "set": side_name, **_short(m)})
+        curve_path.write_text(json.dumps(curve, indent=1))
+        log.info("%s epoch %d %s: far_depth_err=%.3f bins5-10=%s", name, record["epoch"], side_name,
+                 m["far_depth_err"], [round(m[f"depth_err_{k}m"], 3) for k in FAR_BINS])
+
+    t0 = time.perf_counter()
+    train(cfg, out_dir, resume=True, report=report if cfg.stage == "refine" else None, progress=False)
+    log.info("%s trained in %.0f s", name, time.perf_counter() - t0)
+    return out_dir / "best.pt"
+
+
+def training_distribution(overrides: list[str], epochs: tuple[int, ...] = (0, 1)) -> dict[str, Any]:
+    """Per-bin column counts of the training targets as the stage sees them (augmentation on)."""
+    cfg = load_config(TrainConfig, None, overrides)
+    ds = LayoutTargets(open_spec(cfg.data, split="train"), cfg.width, cfg.augment.build(cfg.stage), seed=cfg.seed)
+    raw = LayoutTargets(open_spec(cfg.data, split="train"), cfg.width, None)
+    counts = {"augmented": np.zeros(N_DEPTH_BINS + 1, np.int64), "raw": np.zeros(N_DEPTH_BINS + 1, np.int64)}
+    for which, d in (("augmented", ds), ("raw", raw)):
+        for e in epochs if which == "augmented" else (0,):
+            d.set_epoch(e)
+            for i in range(len(d)):
+                t = d.item(i)
+                lab = depth_bin_labels(t["depth"].numpy()[t["valid"].numpy()])
+                counts[which] += np.bincount(lab, minlength=N_DEPTH_BINS + 1)
+    n_aug = len(epochs)
+    return {"raw": counts["raw"][1:].tolist(), "augmented_per_epoch": (counts["augmented"][1:] / n_aug).tolist()}
+
+
+def evaluate_run(refine_ckpt: Path) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for set_name, spec in EVAL_SETS.items():
+        cache = OUT / "cache"
+        test = cached_predictions(INITIAL_CKPT, refine_ckpt, spec, "test", cache, batch_size=16, device="cpu")
+        val = cached_predictions(INITIAL_CKPT, refine_ckpt, spec, "val", cache, batch_size=16, device="cpu")
+        paper = MergePolicy()
+        search = search_policy(val, objective="depth_err_mean")
+        rows = evaluate_predictions(test, paper)
+        searched = evaluate_predictions(test, search.policy)["merged"]
+        val_rows = evaluate_predictions(val, paper)
+        out[set_name] = {
+            "initial": _short(rows["initial"]), "refine": _short(rows["refine"]),
+            "merged_paper": _short(rows["merged"]), "merged_searched": _short(searched),
+            "searched_policy": search.policy.to_dict(), "searched_on": "val",
+            "val": {"initial": _short(val_rows["initial"]), "refine": _short(val_rows["refine"])},
+        }
+    return out
+
+
+def train_set_error(refine_ckpt: Path, n: int = 60) -> dict[str, Any]:
+    """Both stages on the first ``n`` training rooms, un-augmented (the train side of the gap)."""
+    samples = open_spec(TRAIN_DATA, split="train")
+    samples = [samples[i] for i in range(n)]
+    out = {}
+    for stage, ckpt in (("initial", INITIAL_CKPT), ("refine", refine_ckpt)):
+        model, c = model_from_checkpoint(ckpt)
+        out[stage] = _short(evaluate_model(model, samples, int(c["config"]["width"]), batch_size=16))
+    return out
+
+
+def run_variant(name: str) -> dict[str, Any]:
+    result_path = OUT / "results" / f"{name}.json"
+    if result_path.is_file():
+        log.info("%s: done (%s)", name, result_path)
+        return json.loads(result_path.read_text())
+    overrides, what = VARIANTS[name]
+    t0 = time.perf_counter()
+    ckpt = train_stage(name, overrides, OUT / "refine" / name)
+    train_s = time.perf_counter() - t0
+    cfg = load_config(TrainConfig, None, overrides)
+    hist = json.loads((OUT / "refine" / name / "metrics.json").read_text())
+    curve_path = OUT / "refine" / name / "curve.json"
+    res = {
+        "name": name, "what": what, "overrides": overrides, "config": to_dict(cfg), "train_s": train_s,
+        "best": hist["best"], "history": hist["epochs"],
+        "curve": json.loads(curve_path.read_text()) if curve_path.is_file() else [],
+        "test": evaluate_run(ckpt), "train_set": train_set_error(ckpt),
+        "command": f"OMP_NUM_THREADS=1 python benchmarks/farwall.py --only {name}",
+    }
+    result_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = result_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(res, indent=1))
+    os.replace(tmp, result_path)
+    log.info("%s: written %s", name, result_path)
+    return res
+
+
+def ensure_initial() -> None:
+    if not (OUT / "stages" / "initial" / "DONE").is_file():
+        train_stage("initial", INITIAL, OUT / "stages" / "initial")
+        (OUT / "stages" / "initial" / "DONE").write_text("done\n")
+
+
+def distributions() -> dict[str, Any]:
+    path = OUT / "results" / "_distribution.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    res = {
+        "initial (two-way U(1,2))": training_distribution(INITIAL),
+        "refine (outward U(1,2.5))": training_distribution(VARIANTS["baseline"][0]),
+        "refine, far_frac 0.4": training_distribution(VARIANTS["far40"][0]),
+        "refine, no stretch": training_distribution(VARIANTS["stretch1"][0]),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(res, indent=1))
+    return res
+
+
+# --------------------------------------------------------------------------------------
+# Report
+# --------------------------------------------------------------------------------------
+def _mean_bins(row: dict[str, Any], bins: list[int]) -> float:
+    """Column-weighted mean error over ``bins`` (pooled, as the metrics pool a bin)."""
+    s = sum(row[f"depth_err_{k}m"] * row[f"depth_count_{k}m"] for k in bins if row[f"depth_count_{k}m"])
+    n = sum(row[f"depth_count_{k}m"] for k in bins)
+    return s / n if n else math.nan
+
+
+def _summary_line(name: str, res: dict[str, Any], set_name: str) -> str:
+    t = res["test"][set_name]
+    ini = t["initial"]
+    cells = [name]
+    for row in ("refine", "merged_paper", "merged_searched"):
+        r = t[row]
+        cells.append(f"{_mean_bins(r, FAR_BINS) / _mean_bins(ini, FAR_BINS):.2f}")
+    for row in ("merged_paper", "merged_searched"):
+        cells.append(f"{_mean_bins(t[row], NEAR_BINS) / _mean_bins(ini, NEAR_BINS):.3f}")
+    wins = sum(t["refine"][f"depth_err_{k}m"] < ini[f"depth_err_{k}m"] for k in FAR_BINS)
+    cells.append(f"{wins}/6")
+    cells += [f"{100 * t[r]['iou2d']:.1f}" for r in ("initial", "refine", "merged_paper", "merged_searched")]
+    p = t["searched_policy"]
+    cells.append(f"{p['u_threshold']:g} / {p['distance_threshold']:g}")
+    return "| " + " | ".join(cells) + " |"
+
+
+def report(results: dict[str, dict[str, Any]], dist: dict[str, Any] | None) -> str:
+    lines = ["<!-- generated by `python benchmarks/farwall.py --report`; do not edit by hand -->", ""]
+    lines += ["### Settings", "", f"Initial stage (trained once, shared): `{' '.join(INITIAL)}`.", "",
+              f"Training rooms: `{TRAIN_DATA}`. Test sets: " + ", ".join(
+                  f"{k} `{v}` (split test; thresholds searched on its split val, objective depth_err_mean)"
+                  for k, v in EVAL_SETS.items()) + ".", ""]
+    for set_name in EVAL_SETS:
+        lines += [f"### Summary, {set_name} test set", "",
+                  "Ratios to the initial stage of the column-pooled mean depth error over 5–10 m (far) and "
+                  "1–4 m (near); 'refine wins' = far bins (5..10) where the refinement stage beats the "
+                  "initial one; 2D IoU in %; the searched policy (u / d, metres).", "",
+                  "| variant | far: refine | far: merged paper | far: merged searched | near: merged paper "
+                  "| near: merged searched | refine wins | IoU initial | IoU refine | IoU merged paper "
+                  "| IoU merged searched | searched u / d |",
+                  "|---|" + "---:|" * 11]
+        lines += [_summary_line(n, r, set_name) for n, r in results.items()]
+        lines.append("")
+    for name, res in results.items():
+        own = " ".join(res["overrides"][len(SHARED):])
+        lines += [f"### {name}: {res['what']}", "", f"`{res['command']}`; overrides: `{own}`; "
+                  f"best epoch {res['best'].get('epoch')} on {res['best'].get('metric')}; trained in "
+                  f"{res['train_s']:.0f} s.", ""]
+        for set_name in EVAL_SETS:
+            t = res["test"][set_name]
+            rows = {"Initial stage": t["initial"], "Refinement stage": t["refine"],
+                    "Merged, paper 0.2 m / 5 m": t["merged_paper"],
+                    f"Merged, searched {t['searched_policy']['u_threshold']:g} m / "
+                    f"{t['searched_policy']['distance_threshold']:g} m": t["merged_searched"]}
+            lines += [f"{set_name} test set:", "", paper_table(rows), ""]
+        if res.get("curve"):
+            lines += ["Learning curve (per epoch, " + res["curve"][0]["set"] + "): mean depth error by far bin, m",
+                      "", "| epoch | " + " | ".join(str(k) for k in FAR_BINS) + " | far (>= 5 m) | own val "
+                      + res["best"].get("metric", "") + " |", "|---:|" + "---:|" * (len(FAR_BINS) + 2)]
+            own = {h["epoch"]: h.get(f"val/{res['best'].get('metric')}", math.nan) for h in res["history"]}
+            for c in res["curve"]:
+                lines.append(f"| {c['epoch']} | " + " | ".join(f"{c[f'depth_err_{k}m']:.3f}" for k in FAR_BINS)
+                             + f" | {c['far_depth_err']:.3f} | {own.get(c['epoch'], math.nan):.3f} |")
+            lines.append("")
+        ts = res.get("train_set")
+        if ts:
+            lines += ["Training rooms (first 60, no augmentation), the train side of the gap:", "",
+                      paper_table({"Initial stage (train)": ts["initial"], "Refinement stage (train)": ts["refine"]}),
+                      ""]
+    if dist:
+        lines += ["### Training columns per depth bin", "",
+                  "Valid columns per epoch of the training targets (300 rooms x 256 columns), "
+                  "raw and as each stage's augmentation draws them (mean of epochs 0 and 1).", "",
+                  "| data | " + " | ".join(str(k) for k in range(1, N_DEPTH_BINS + 1)) + " | >= 5 m share |",
+                  "|---|" + "---:|" * (N_DEPTH_BINS + 1)]
+        seen_raw = set()
+        for name, d in dist.items():
+            for which in ("raw", "augmented_per_epoch"):
+                v = d[which]
+                if which == "raw":
+                    key = json.dumps(v)
+                    if key in seen_raw:
+                        continue
+                    seen_raw.add(key)
+                label = f"{name}, {'raw' if which == 'raw' else 'augmented'}"
+                far = sum(v[4:]) / max(1, sum(v))
+                lines.append(f"| {label} | " + " | ".join(f"{x:.0f}" for x in v) + f" | {100 * far:.1f} % |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_report(path: Path) -> None:
+    results = {}
+    for name in VARIANTS:
+        p = OUT / "results" / f"{name}.json"
+        if p.is_file():
+            results[name] = json.loads(p.read_text())
+    dpath = OUT / "results" / "_distribution.json"
+    dist = json.loads(dpath.read_text()) if dpath.is_file() else None
+    text = report(results, dist)
+    doc = path.read_text() if path.is_file() else "# Far walls\n\n<!-- tables:start -->\n<!-- tables:end -->\n"
+    start, end = "<!-- tables:start -->", "<!-- tables:end -->"
+    if start in doc and end in doc:
+        doc = doc[: doc.index(start) + len(start)] + "\n" + text + "\n" + doc[doc.index(end):]
+    else:
+        doc += f"\n{start}\n{text}\n{end}\n"
+    path.write_text(doc)
+    print(f"wrote {path} ({len(results)} variants)")
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--only", help="comma-separated variant names (default: all, in order)")
+    ap.add_argument("--report", action="store_true", help="only write the tables into docs/farwall.md")
+    ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "farwall.md")
+    ap.add_argument("--distribution", action="store_true", help="also count training columns per bin")
+    args = ap.parse_args(argv)
+    if args.report:
+        write_report(args.doc)
+        return
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    os.chdir(ROOT)
+    _setup_logging(OUT / "farwall.log")
+    ensure_initial()
+    names = args.only.split(",") if args.only else list(VARIANTS)
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
+    if args.distribution:
+        distributions()
+    for name in names:
+        run_variant(name)
+    write_report(args.doc)
+
+
+if __name__ == "__main__":
+    main()
