@@ -37,7 +37,6 @@ import torch  # noqa: E402
 
 from u2rle.config import load_config, to_dict  # noqa: E402
 from u2rle.data import open_spec  # noqa: E402
-from u2rle.data.targets import LayoutTargets  # noqa: E402
 from u2rle.evaluate import cached_predictions  # noqa: E402
 from u2rle.inference import evaluate_model  # noqa: E402
 from u2rle.merge import MergePolicy, search_policy  # noqa: E402
@@ -62,8 +61,10 @@ SHARED = [
     "width=256", "model.backbone=resnet18", "model.compression=cphc", "model.rnn_hidden=64", "model.rnn_layers=1",
     "optim.batch_size=8", "optim.lr=0.0005", "workers=0", "seed=0",
 ]
-EPOCHS = 10
-INITIAL = [*SHARED, "stage=initial", f'data="{TRAIN_DATA}"', f"optim.epochs={EPOCHS}", "optim.schedule=cosine"]
+INITIAL_EPOCHS = 10
+EPOCHS = 6  # every refinement variant (the machine is shared: ~2.5 min per epoch under load)
+INITIAL = [*SHARED, "stage=initial", f'data="{TRAIN_DATA}"', f"optim.epochs={INITIAL_EPOCHS}",
+           "optim.schedule=cosine"]
 INITIAL_CKPT = OUT / "stages" / "initial" / "best.pt"
 
 
@@ -142,20 +143,36 @@ def train_stage(name: str, overrides: list[str], out_dir: Path) -> Path:
 
 
 def training_distribution(overrides: list[str], epochs: tuple[int, ...] = (0, 1)) -> dict[str, Any]:
-    """Per-bin column counts of the training targets as the stage sees them (augmentation on)."""
+    """Per-bin valid-column counts of the training targets as the stage's augmentation draws them.
+
+    The targets depend on the layout only, so the draws of :func:`u2rle.data.augment.augment`
+    (same seeds as :class:`~u2rle.data.targets.LayoutTargets`: ``[seed, epoch, index]``) are
+    applied to the polygon with a tiny stand-in image; the stretch factors are exactly the
+    training ones, the roll is the same fraction of a turn.
+    """
+    from u2rle.data.augment import augment
+    from u2rle.data.targets import sample_targets
+
     cfg = load_config(TrainConfig, None, overrides)
-    ds = LayoutTargets(open_spec(cfg.data, split="train"), cfg.width, cfg.augment.build(cfg.stage), seed=cfg.seed)
-    raw = LayoutTargets(open_spec(cfg.data, split="train"), cfg.width, None)
-    counts = {"augmented": np.zeros(N_DEPTH_BINS + 1, np.int64), "raw": np.zeros(N_DEPTH_BINS + 1, np.int64)}
-    for which, d in (("augmented", ds), ("raw", raw)):
-        for e in epochs if which == "augmented" else (0,):
-            d.set_epoch(e)
-            for i in range(len(d)):
-                t = d.item(i)
-                lab = depth_bin_labels(t["depth"].numpy()[t["valid"].numpy()])
-                counts[which] += np.bincount(lab, minlength=N_DEPTH_BINS + 1)
-    n_aug = len(epochs)
-    return {"raw": counts["raw"][1:].tolist(), "augmented_per_epoch": (counts["augmented"][1:] / n_aug).tolist()}
+    samples = open_spec(cfg.data, split="train")
+    aug = cfg.augment.build(cfg.stage)
+    dummy = np.zeros((2, 4, 3), np.uint8)
+    raw = np.zeros(N_DEPTH_BINS + 1, np.int64)
+    seen = np.zeros(N_DEPTH_BINS + 1, np.int64)
+    for i in range(len(samples)):
+        s = samples[i]
+        for e in (None, *epochs):
+            poly = s.polygon_m
+            if e is not None:
+                rng = np.random.default_rng([cfg.seed, e, i])
+                _, poly, _, _ = augment(dummy, poly, (), aug, rng)
+            t = sample_targets(poly, (), cfg.width, s.camera_height_m, s.ceiling_height_m)
+            lab = np.bincount(depth_bin_labels(t["depth"][t["valid"]]), minlength=N_DEPTH_BINS + 1)
+            if e is None:
+                raw += lab
+            else:
+                seen += lab
+    return {"raw": raw[1:].tolist(), "augmented_per_epoch": (seen[1:] / len(epochs)).tolist()}
 
 
 def evaluate_run(refine_ckpt: Path) -> dict[str, Any]:
