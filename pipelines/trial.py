@@ -207,6 +207,10 @@ def _same_validation(cfg_init: TrainConfig, cfg_ref: TrainConfig) -> TrainConfig
             and cfg_ref.max_val_samples == cfg_init.max_val_samples:
         return cfg_ref
     val = cfg_init.val_data or f"{cfg_init.data},split=val"
+    if cfg_ref.val_data and cfg_ref.val_data != val:
+        raise ConfigError(f"refine.val_data {cfg_ref.val_data!r} differs from the initial stage's validation "
+                          f"{val!r}: the merge is chosen on one validation set, so set val_data in 'shared'")
+    log.info("refinement stage validates on the initial stage's validation set %s", val)
     return dataclasses.replace(cfg_ref, val_data=val, max_val_samples=cfg_init.max_val_samples)
 
 

@@ -9,6 +9,8 @@ description: >
 trial:
   shared:
     data: "synthetic:n=300,seed=0,val_size=40,test_size=100"
+    # far-rich validation for both stages: the merge is chosen on one validation set
+    val_data: "synthetic:n=300,seed=0,far_frac=0.4,val_size=40,test_size=100,split=val"
     width: 256
     model: {backbone: resnet18, compression: cphc, rnn_hidden: 64, rnn_layers: 1}
     optim: {epochs: 6, batch_size: 8, lr: 0.0005, schedule: cosine}
@@ -17,7 +19,6 @@ trial:
     optim: {epochs: 10}
   refine:
     data: "synthetic:n=300,seed=0,far_frac=0.4,val_size=40,test_size=100"
-    val_data: "synthetic:n=300,seed=0,far_frac=0.4,val_size=40,test_size=100,split=val"
     loss: {floor_weight: depth}
   merge: {objective: depth_err_mean}
   overlays: 1
