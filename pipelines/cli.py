@@ -13,7 +13,8 @@ Ray, Optuna and MLflow are imported only when a command runs.
 from __future__ import annotations
 
 import argparse
-import json
+import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -47,8 +48,14 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
                        description="Launch (or resume) a sweep of trials on Ray Tune.")
     p.add_argument("--space", type=Path, help="search space YAML (not needed with --resume)")
     _add_common(p)
-    p.add_argument("--storage", type=Path, default=DEFAULT_STORAGE / "sweeps",
-                   help="sweep storage (must be shared by every node on a cluster)")
+    p.add_argument("--storage", default=str(DEFAULT_STORAGE / "sweeps"),
+                   help="sweep storage: a folder (shared by every node on a cluster) or s3://BUCKET/PREFIX "
+                        "(credentials and endpoint from the AWS_* variables, AWS_ENDPOINT_URL)")
+    p.add_argument("--stage-cache", metavar="DIR_OR_S3_URI",
+                   help="a stage cache shared with other sweeps (default: <storage>/<name>/cache)")
+    p.add_argument("--tracking-deadline", type=float, metavar="SECONDS",
+                   help="stop cleanly (resumable) when the tracking server stays unreachable this long "
+                        "(default 900; meanwhile what cannot be sent is queued and replayed)")
     p.add_argument("--name", help="sweep name (default: <space>-<time>)")
     p.add_argument("--address", help="connect to an existing Ray cluster (e.g. auto or HEAD:6379)")
     p.add_argument("--resume", metavar="NAME", help="continue the sweep NAME after its driver stopped")
@@ -79,7 +86,9 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("mlflow-server", help="start an MLflow tracking server on 127.0.0.1",
                        description="An MLflow tracking server for dashboards and cluster sweeps.")
     p.add_argument("--backend-store-uri", default=f"sqlite:///{(DEFAULT_STORAGE / 'sweeps' / 'mlflow.db')}")
-    p.add_argument("--artifacts-destination", type=Path, default=DEFAULT_STORAGE / "sweeps" / "mlartifacts")
+    p.add_argument("--artifacts-destination", default=str(DEFAULT_STORAGE / "sweeps" / "mlartifacts"),
+                   help="a folder or s3://BUCKET/PREFIX (the server uploads artifacts there with the AWS_* "
+                        "variables)")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback; 0.0.0.0 exposes it)")
     p.add_argument("--port", type=int, default=5000)
     p.set_defaults(func=_cmd_mlflow_server)
@@ -109,14 +118,26 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         return 2
     space = args.space
     if args.resume and not space:
-        saved = args.storage / args.resume / "u2rle_sweep.json"
-        if not saved.is_file():
-            print(f"u2rle sweep: {saved}: no such sweep to resume", file=sys.stderr)
+        from pipelines.sweep import read_sweep_record
+
+        saved = read_sweep_record(args.storage, args.resume)
+        if saved is None:
+            print(f"u2rle sweep: {args.storage}/{args.resume}/u2rle_sweep.json: no such sweep to resume",
+                  file=sys.stderr)
             return 2
-        space = Path(json.loads(saved.read_text())["space_path"])
-    res = run_sweep(space, tracking_uri=args.tracking_uri, storage=args.storage, experiment=args.experiment,
-                    name=args.name, address=args.address, resume=args.resume, overrides=args.overrides,
-                    num_samples=args.num_samples, num_cpus=args.num_cpus, evaluate_test=not args.no_test)
+        space = Path(saved["space_path"])
+    if args.tracking_deadline is not None:
+        os.environ["U2RLE_TRACKING_DEADLINE_S"] = str(args.tracking_deadline)
+    from pipelines.sweep import SweepInterrupted
+
+    try:
+        res = run_sweep(space, tracking_uri=args.tracking_uri, storage=args.storage, experiment=args.experiment,
+                        name=args.name, address=args.address, resume=args.resume, overrides=args.overrides,
+                        num_samples=args.num_samples, num_cpus=args.num_cpus, evaluate_test=not args.no_test,
+                        stage_cache=args.stage_cache)
+    except SweepInterrupted as exc:
+        print(f"u2rle sweep: {exc}", file=sys.stderr, flush=True)
+        return exc.exit_code
     print(f"sweep {res.name}: {res.n_trials} trials ({res.n_errored} failed), "
           f"{res.stage_trainings} stage trainings, {res.wall_s:.0f} s")
     print(f"best trial: {res.best_trial_id}, policy {res.best_policy}")
@@ -155,11 +176,22 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _cmd_mlflow_server(args: argparse.Namespace) -> int:
     from pipelines.mlflow_server import MlflowServer
 
-    with MlflowServer(args.backend_store_uri, args.artifacts_destination, host=args.host, port=args.port) as srv:
-        print(f"MLflow tracking server at {srv.url} (Ctrl-C to stop)", flush=True)
-        try:
-            while srv.alive():
-                time.sleep(1)
-        except KeyboardInterrupt:
-            pass
+    def on_term(signum, frame):  # SIGTERM like Ctrl-C: leave the with-block, which stops the server
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        with MlflowServer(args.backend_store_uri, args.artifacts_destination, host=args.host,
+                          port=args.port) as srv:
+            print(f"MLflow tracking server at {srv.url} (pid {srv.proc.pid}; Ctrl-C or SIGTERM stops it)",
+                  flush=True)
+            try:
+                while srv.alive():
+                    time.sleep(1)
+            except KeyboardInterrupt:
+                print("stopping the MLflow tracking server", flush=True)
+    except KeyboardInterrupt:  # a signal during startup: MlflowServer.start stopped what it started
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, old)
     return 0

@@ -4,7 +4,10 @@
 
 The server runs as its own process group with one worker and job execution disabled
 (otherwise it forks ~8 extra workers), serving artifacts itself so that remote clients
-need no shared file system for them. ``stop()`` sends SIGTERM to the group.
+need no shared file system for them; ``--artifacts-destination s3://BUCKET/PREFIX`` puts
+them in an object store (credentials from the server's ``AWS_*`` environment). It binds
+127.0.0.1 unless given another host. ``stop()`` sends SIGTERM to the group (SIGKILL after
+``timeout_s``); ``u2rle mlflow-server`` calls it on Ctrl-C and on SIGTERM.
 """
 
 from __future__ import annotations
@@ -33,7 +36,9 @@ class MlflowServer:
     def __init__(self, backend_store_uri: str, artifacts_destination: str | Path, host: str = "127.0.0.1",
                  port: int | None = None, startup_timeout_s: float = 90.0, log_path: str | Path | None = None) -> None:
         self.backend_store_uri = backend_store_uri
-        self.artifacts_destination = Path(artifacts_destination).resolve()
+        # a folder, or an object-store URI (s3://...) handed to the server as it is
+        dest = str(artifacts_destination)
+        self.artifacts_destination: str | Path = dest if "://" in dest else Path(dest).resolve()
         self.host = host
         self.port = port or free_port(host)
         self.startup_timeout_s = startup_timeout_s
@@ -47,7 +52,8 @@ class MlflowServer:
     def start(self) -> MlflowServer:
         if self.backend_store_uri.startswith("sqlite:///"):
             Path(self.backend_store_uri[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
-        self.artifacts_destination.mkdir(parents=True, exist_ok=True)
+        if isinstance(self.artifacts_destination, Path):
+            self.artifacts_destination.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ, MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false", MLFLOW_DISABLE_TELEMETRY="true")
         cmd = [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", self.backend_store_uri,
                "--artifacts-destination", str(self.artifacts_destination), "--serve-artifacts",
@@ -55,13 +61,17 @@ class MlflowServer:
         log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
         self.proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         deadline = time.monotonic() + self.startup_timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"mlflow server exited with code {self.proc.returncode} "
-                                   f"(see {self.log_path or 'its output'})")
-            if self._healthy():
-                return self
-            time.sleep(0.5)
+        try:
+            while time.monotonic() < deadline:
+                if self.proc.poll() is not None:
+                    raise RuntimeError(f"mlflow server exited with code {self.proc.returncode} "
+                                       f"(see {self.log_path or 'its output'})")
+                if self._healthy():
+                    return self
+                time.sleep(0.5)
+        except BaseException:  # e.g. Ctrl-C / SIGTERM while it starts: stop it, it is in its own session
+            self.stop()
+            raise
         self.stop()
         raise TimeoutError(f"mlflow server did not answer on {self.url} within {self.startup_timeout_s:.0f}s")
 

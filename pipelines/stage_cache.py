@@ -15,8 +15,17 @@ Layout under ``root``::
     predictions/<key>.npz    cached per-column predictions of a stage pair on a split
 
 Locks are POSIX advisory locks: they work between processes on one machine and on
-shared file systems that support them (NFS with lockd, Lustre, CephFS); on an object
-store (S3) use a POSIX mount.
+shared file systems that support them (NFS with lockd, Lustre, CephFS).
+
+On an object store (``StageCache("s3://bucket/prefix/cache")``) the same layout lives in
+the bucket and ``root`` is a local mirror (:func:`pipelines.storage.local_mirror`). A stage
+is claimed with :class:`pipelines.storage.LeaseClaim` (``stages/<key>.claim``, an atomic
+create-if-absent with a heart-beaten lease of ``U2RLE_LEASE_S`` seconds); the trainer
+uploads ``last.pt``, ``best.pt`` and ``metrics.json`` after every epoch and ``DONE`` last,
+so a claim left by a dead node expires and whoever takes it over resumes from the last
+uploaded epoch. :meth:`StageCache.lock` claims ``locks/<name>.claim`` the same way and
+also syncs ``predictions/``: entering fetches what other nodes wrote, leaving uploads
+what was written here.
 """
 
 from __future__ import annotations
@@ -33,6 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pipelines.storage import LeaseClaim, ObjectStore, lease_seconds, local_mirror, parse_storage
 from u2rle.config import to_dict
 from u2rle.data import parse_data_spec
 from u2rle.train import TrainConfig, TrainResult, train
@@ -102,14 +112,28 @@ class StageEntry:
 class StageCache:
     """Train-once storage of stages under ``root`` (see the module docstring)."""
 
-    def __init__(self, root: str | Path) -> None:
-        self.root = Path(root)
+    def __init__(self, root: str | Path, lease_s: float | None = None, poll_s: float | None = None) -> None:
+        self.remote: ObjectStore | None = None
+        self.lease_s = float(lease_s if lease_s is not None else lease_seconds())
+        self.poll_s = float(poll_s if poll_s is not None else min(2.0, max(self.lease_s / 6.0, 0.2)))
+        if str(root).startswith("s3://"):
+            loc = parse_storage(str(root))
+            self.remote = loc.store()
+            self.uri = loc.uri
+            self.root = local_mirror(loc)
+        else:
+            self.root = Path(root)
+            self.uri = str(self.root)
         (self.root / "stages").mkdir(parents=True, exist_ok=True)
         (self.root / "predictions").mkdir(parents=True, exist_ok=True)
 
     @contextlib.contextmanager
     def lock(self, name: str) -> Iterator[float]:
-        """Hold the advisory lock ``name``; yields the seconds spent waiting for it."""
+        """Hold the lock ``name``; yields the seconds spent waiting for it (see module doc)."""
+        if self.remote is not None:
+            with self._remote_lock(name) as waited:
+                yield waited
+            return
         path = self.root / "stages" / f"{name}.lock"
         t0 = time.perf_counter()
         with open(path, "a+") as fh:
@@ -128,7 +152,51 @@ class StageCache:
         return self.root / "stages" / key
 
     def is_done(self, key: str) -> bool:
-        return (self.entry_dir(key) / "DONE").is_file()
+        if (self.entry_dir(key) / "DONE").is_file():
+            return True
+        return self.remote is not None and self.remote.exists(f"stages/{key}/DONE")
+
+    def done_keys(self) -> list[str]:
+        """Keys of every finished stage (in the bucket for an object store)."""
+        if self.remote is not None:
+            return sorted(n[: -len("/DONE")] for n in self.remote.list("stages") if n.endswith("/DONE"))
+        return sorted(p.parent.name for p in (self.root / "stages").glob("*/DONE"))
+
+    @contextlib.contextmanager
+    def _remote_lock(self, name: str) -> Iterator[float]:
+        claim = LeaseClaim(self.remote, f"locks/{name}.claim", self.lease_s)
+        waited = claim.acquire(self.poll_s)
+        try:
+            self._sync_predictions(down=True)
+            yield waited
+            self._sync_predictions(down=False)
+        finally:
+            claim.release()
+
+    def _sync_predictions(self, down: bool) -> None:
+        local = {p.name for p in (self.root / "predictions").glob("*.npz")}
+        remote = {n for n in self.remote.list("predictions") if n.endswith(".npz") and "/" not in n}
+        if down:
+            for n in sorted(remote - local):
+                self.remote.get_file(f"predictions/{n}", self.root / "predictions" / n)
+        else:
+            for n in sorted(local - remote):
+                self.remote.put_file(f"predictions/{n}", self.root / "predictions" / n)
+
+    def _fetch_entry(self, key: str) -> None:
+        """Download a finished stage from the bucket (``DONE`` last); ``last.pt`` is not needed."""
+        self.remote.download_dir(f"stages/{key}", self.entry_dir(key), skip={"last.pt"}, last="DONE")
+
+    def _cache_hit(self, cfg: TrainConfig, key: str, waited: float, report) -> StageEntry:
+        path = self.entry_dir(key)
+        if self.remote is not None and not (path / "DONE").is_file():
+            self._fetch_entry(key)
+        history = json.loads((path / "metrics.json").read_text())["epochs"]
+        log.info("stage %s: cache hit (%s), waited %.1fs", cfg.stage, key, waited)
+        if report is not None:
+            for rec in history:
+                report(rec, path / "best.pt")
+        return StageEntry(key, path, path / "best.pt", False, waited, history)
 
     def get_or_train(
         self,
@@ -143,15 +211,12 @@ class StageCache:
         ``metrics.json`` on a cache hit), so that trial progress looks the same either way.
         """
         key, identity = stage_key(cfg)
+        if self.remote is not None:
+            return self._get_or_train_remote(cfg, key, identity, report, progress)
         path = self.entry_dir(key)
         with self.lock(key) as waited:
             if self.is_done(key):
-                history = json.loads((path / "metrics.json").read_text())["epochs"]
-                log.info("stage %s: cache hit (%s), waited %.1fs", cfg.stage, key, waited)
-                if report is not None:
-                    for rec in history:
-                        report(rec, path / "best.pt")
-                return StageEntry(key, path, path / "best.pt", False, waited, history)
+                return self._cache_hit(cfg, key, waited, report)
             path.mkdir(parents=True, exist_ok=True)
             (path / "identity.json").write_text(json.dumps(identity, indent=2, sort_keys=True))
             resume = (path / "last.pt").is_file()
@@ -162,6 +227,59 @@ class StageCache:
                                        "config": to_dict(cfg)}, indent=2))
             tmp.replace(path / "DONE")
             return StageEntry(key, path, result.best_checkpoint, True, waited, result.history)
+
+    def _get_or_train_remote(self, cfg: TrainConfig, key: str, identity: dict[str, Any], report,
+                             progress: bool) -> StageEntry:
+        """The object-store path of :meth:`get_or_train`: claim, resume, upload per epoch."""
+        path = self.entry_dir(key)
+        rel = f"stages/{key}"
+        t0 = time.monotonic()
+        while True:
+            if self.is_done(key):
+                return self._cache_hit(cfg, key, time.monotonic() - t0, report)
+            claim = LeaseClaim(self.remote, f"{rel}.claim", self.lease_s)
+            if claim.try_acquire():
+                break
+            time.sleep(self.poll_s)
+        waited = time.monotonic() - t0
+        try:
+            if self.remote.exists(f"{rel}/DONE"):  # finished between the check and the claim
+                claim.release()
+                return self._cache_hit(cfg, key, waited, report)
+            path.mkdir(parents=True, exist_ok=True)
+            # a claim taken over from a dead node resumes from its last uploaded epoch
+            for name in ("last.pt", "best.pt", "metrics.json"):
+                self.remote.get_file(f"{rel}/{name}", path / name)
+            (path / "identity.json").write_text(json.dumps(identity, indent=2, sort_keys=True))
+            self.remote.put_file(f"{rel}/identity.json", path / "identity.json")
+            resume = (path / "last.pt").is_file()
+            log.info("stage %s: training into %s (%s/%s)%s", cfg.stage, path, self.uri, rel,
+                     " (resuming)" if resume else "")
+
+            def upload_then_report(record: dict[str, Any], checkpoint: Path) -> None:
+                for name in ("best.pt", "metrics.json", "last.pt"):  # last.pt last: a resume needs all three
+                    if (path / name).is_file():
+                        self.remote.put_file(f"{rel}/{name}", path / name)
+                if claim.lost:
+                    raise RuntimeError(f"{self.uri}/{rel}: another node took over this stage's claim")
+                if report is not None:
+                    report(record, checkpoint)
+
+            result: TrainResult = train(cfg, path, resume=resume, report=upload_then_report, progress=progress,
+                                        keep_last=False)
+            tmp = path / ".DONE.tmp"
+            tmp.write_text(json.dumps({"best_epoch": result.best_epoch, "best_score": result.best_score,
+                                       "config": to_dict(cfg)}, indent=2))
+            tmp.replace(path / "DONE")
+            self.remote.upload_dir(path, rel, skip={"DONE", "last.pt"})
+            self.remote.put_file(f"{rel}/DONE", path / "DONE")  # written last: the entry is complete
+            try:
+                self.remote.delete(f"{rel}/last.pt")
+            except Exception as exc:  # noqa: BLE001 - a leftover last.pt only costs space
+                log.warning("%s/%s/last.pt: not deleted: %s", self.uri, rel, exc)
+            return StageEntry(key, path, result.best_checkpoint, True, waited, result.history)
+        finally:
+            claim.release()
 
     def predictions_path(self, key: str) -> Path:
         return self.root / "predictions" / f"{key}.npz"

@@ -4,6 +4,7 @@
     u2rle sweep --space search_spaces/paper.yaml --address auto \\
         --storage /shared/u2rle --tracking-uri http://tracking:5000  # an existing Ray cluster
     u2rle sweep --space search_spaces/debug.yaml --resume debug-20261214-101500
+    u2rle sweep --space search_spaces/debug.yaml --storage s3://bucket/sweeps  # object storage
 
 Each trial is :func:`pipelines.trial.run_trial` (both stages, merge search, validation
 metrics); this module only wraps it for Tune, reports its metrics (the one place that
@@ -11,6 +12,12 @@ calls ``tune.report``), attaches MLflow on the driver, picks the best trial on t
 validation objective and evaluates that trial once on the test split. Stages are cached
 content-addressed under ``<storage>/<name>/cache`` so trials that share a stage train it
 once, and merge thresholds in the space are scored on cached predictions.
+
+Storage (:mod:`pipelines.storage`) is checked before anything starts. On ``s3://`` storage
+Ray Tune keeps its state in the bucket, the stage cache claims stages with leases, and
+trial folders are uploaded by the trial and fetched by the driver. SIGINT / SIGTERM (and a
+tracking outage past its deadline) stop the sweep cleanly: open MLflow runs end KILLED and
+:class:`SweepInterrupted` carries the exact resume command.
 """
 
 from __future__ import annotations
@@ -19,10 +26,12 @@ import json
 import logging
 import os
 import shutil
+import signal
 import socket
 import tempfile
 import time
 import uuid
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,9 +39,11 @@ from typing import Any
 from ray.tune import Callback
 
 from pipelines.space import SearchSpace, describe, load_space
-from pipelines.tracking import Tracker, default_tracking_uri, flatten_params, is_remote_uri
+from pipelines.storage import StorageLocation, check_storage, local_mirror, parse_storage
+from pipelines.tracking import Tracker, TrackingOutage, default_tracking_uri, flatten_params, is_remote_uri
 
-__all__ = ["SweepResult", "ClusterUnreachable", "run_sweep", "check_cluster_reach", "tune_trial"]
+__all__ = ["SweepResult", "ClusterUnreachable", "SweepInterrupted", "run_sweep", "check_cluster_reach",
+           "tune_trial", "resume_command", "read_sweep_record"]
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +57,19 @@ STATE_SYNC_PERIOD_S = 5
 
 class ClusterUnreachable(ValueError):
     """The storage path or the tracking store cannot be reached from every node."""
+
+
+class SweepInterrupted(RuntimeError):
+    """The sweep stopped before its end (a signal, or a tracking outage past its deadline).
+
+    Its state is saved; ``str(exc)`` says why and gives the resume command; ``exit_code``
+    is 130 for SIGINT, 143 for SIGTERM and 75 (try again later) for a tracking outage.
+    """
+
+    def __init__(self, message: str, exit_code: int, resume: str) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+        self.resume = resume
 
 
 @dataclass
@@ -103,14 +127,189 @@ def tune_trial(params: dict[str, Any], base: dict[str, Any]) -> None:
         logging.basicConfig(level=base["log_level"])
     cfg = resolve_trial_config(base, params)
     trial_id = tune.get_context().get_trial_id()
-    workdir = Path(base["sweep_dir"]) / "trials" / trial_id
+    sweep_dir, cache_root = _trial_storage(base)
+    workdir = sweep_dir / "trials" / trial_id
     workdir.mkdir(parents=True, exist_ok=True)
     (workdir / "params.json").write_text(json.dumps(params, indent=2, default=str))
     if tune.get_checkpoint() is not None:
         log.info("trial %s restarts; finished stages come from the cache, a killed one resumes", trial_id)
     from pipelines.trial import run_trial
 
-    run_trial(cfg, workdir, cache_root=Path(base["sweep_dir"]) / "cache", report=_report_to_tune)
+    try:
+        run_trial(cfg, workdir, cache_root=cache_root, report=_report_to_tune)
+    finally:
+        _push_trial(base, workdir)
+
+
+# --------------------------------------------------------------------------------------
+# Storage (a folder, or a bucket with a local mirror on each node)
+# --------------------------------------------------------------------------------------
+def _sweep_location(base: dict[str, Any]) -> StorageLocation | None:
+    """The sweep's bucket location, or None for folder storage."""
+    uri = base.get("sweep_uri")
+    return parse_storage(uri) if uri and str(uri).startswith("s3://") else None
+
+
+def _trial_storage(base: dict[str, Any]) -> tuple[Path, str | Path]:
+    """This node's sweep folder and the stage cache's root (a folder or an ``s3://`` URI):
+    ``base["cache_uri"]`` when the sweep names one (shared by sweeps), else ``<sweep>/cache``."""
+    loc = _sweep_location(base)
+    shared = base.get("cache_uri")
+    if loc is None:
+        return Path(base["sweep_dir"]), shared or Path(base["sweep_dir"]) / "cache"
+    return local_mirror(loc), shared or loc.child("cache").uri
+
+
+def _push_trial(base: dict[str, Any], workdir: Path) -> None:
+    """Upload a trial folder to the bucket (nothing to do on folder storage)."""
+    loc = _sweep_location(base)
+    if loc is not None:
+        loc.store().upload_dir(workdir, f"trials/{workdir.name}")
+
+
+def _pull_trial(base: dict[str, Any], trial_id: str, with_stages: bool = False) -> Path:
+    """This node's copy of a trial folder (fetched from the bucket when missing); with
+    ``with_stages`` also its stages, and ``result.json``'s stage paths point at them."""
+    loc = _sweep_location(base)
+    sweep_dir, cache_root = _trial_storage(base)
+    work = sweep_dir / "trials" / trial_id
+    if loc is None:
+        return work
+    if not (work / "result.json").is_file() or with_stages:
+        loc.store().download_dir(f"trials/{trial_id}", work)
+    if with_stages and (work / "result.json").is_file():
+        from pipelines.stage_cache import StageCache
+
+        cache = StageCache(cache_root)
+        res = json.loads((work / "result.json").read_text())
+        for stage, ckpt in res["stages"].items():
+            key = Path(ckpt).parent.name
+            if not (cache.entry_dir(key) / "DONE").is_file():
+                cache._fetch_entry(key)
+            res["stages"][stage] = str(cache.entry_dir(key) / Path(ckpt).name)
+        (work / "result.json").write_text(json.dumps(res, indent=2))
+    return work
+
+
+def _cache_uri(stage_cache: str | Path | None, saved: dict[str, Any] | None) -> str | None:
+    """The stage cache a sweep shares with others (``--stage-cache``), kept across a resume."""
+    if stage_cache is None:
+        return (saved or {}).get("cache_uri")
+    loc = check_storage(stage_cache)
+    return loc.uri
+
+
+def _save_sweep_file(sweep_loc: StorageLocation, sweep_dir: Path, name: str, data: dict[str, Any]) -> None:
+    (sweep_dir / name).write_text(json.dumps(data, indent=2, default=str))
+    if sweep_loc.is_remote:
+        sweep_loc.store().put_file(name, sweep_dir / name)
+
+
+def read_sweep_record(storage: str | Path, name: str) -> dict[str, Any] | None:
+    """The saved ``u2rle_sweep.json`` of sweep ``name`` (from the folder or the bucket)."""
+    loc = parse_storage(storage).child(name)
+    if loc.is_remote:
+        got = loc.store().get_bytes("u2rle_sweep.json")
+        return json.loads(got[0]) if got else None
+    f = Path(loc.local) / "u2rle_sweep.json"
+    return json.loads(f.read_text()) if f.is_file() else None
+
+
+def _sweep_saved(sweep_loc: StorageLocation) -> bool:
+    """Whether Ray Tune's state of a sweep exists (``tuner.pkl``)."""
+    if sweep_loc.is_remote:
+        return sweep_loc.store().exists("tuner.pkl")
+    return (Path(sweep_loc.local) / "tuner.pkl").is_file()
+
+
+def resume_command(storage: StorageLocation, name: str, tracking_uri: str | None) -> str:
+    """The exact command that continues a stopped sweep."""
+    import shlex
+
+    cmd = ["u2rle", "sweep", "--resume", name, "--storage", storage.uri]
+    if tracking_uri:
+        cmd += ["--tracking-uri", tracking_uri]
+    return shlex.join(cmd)
+
+
+# --------------------------------------------------------------------------------------
+# Stopping cleanly (signals, tracking outages)
+# --------------------------------------------------------------------------------------
+class _StopSignals:
+    """While active: SIGTERM acts like SIGINT (Ray Tune's handler saves the experiment
+    state and stops its trials; outside ``fit`` it raises KeyboardInterrupt). Records
+    which signal asked, and lets the tracker stop the sweep the same way."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.reason: str | None = None
+        self._old: Any = None
+
+    def __enter__(self) -> _StopSignals:
+        import threading
+
+        if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
+            self._old = signal.getsignal(signal.SIGTERM)
+            signal.signal(signal.SIGTERM, self._on_term)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old)
+            self._old = None
+
+    def _on_term(self, signum, frame) -> None:
+        self.signum = self.signum or signum
+        self._interrupt(frame)
+
+    def note_sigint(self) -> None:
+        self.signum = self.signum or signal.SIGINT
+
+    def stop(self, reason: str) -> None:
+        """Stop the sweep from inside (the tracker's outage deadline)."""
+        self.reason = self.reason or reason
+        self._interrupt(None)
+
+    def _interrupt(self, frame) -> None:
+        handler = signal.getsignal(signal.SIGINT)
+        if callable(handler) and handler is not signal.default_int_handler:
+            handler(signal.SIGINT, frame)  # Ray Tune's: ends fit() after saving the state
+        else:
+            raise KeyboardInterrupt
+
+
+def _stopped_trials(grid) -> list[str]:
+    """Trials that did not reach an end state (the experiment was interrupted)."""
+    trials = getattr(getattr(grid, "_experiment_analysis", None), "trials", None) or []
+    return [t.trial_id for t in trials if t.status not in ("TERMINATED", "ERROR")]
+
+
+def _end_interrupted(tracker: Tracker | None, parent_id: str | None, stop: _StopSignals,
+                     resume: str) -> SweepInterrupted:
+    """End every open run KILLED and build the exception that tells the user how to resume."""
+    if stop.reason:
+        why, code = stop.reason, 75
+    else:
+        signum = stop.signum or signal.SIGINT
+        why, code = f"stopped by {signal.Signals(signum).name}", 128 + int(signum)
+    if tracker is None:
+        return SweepInterrupted(f"sweep stopped: {why}, before any trial started.\nResume with:\n  {resume}",
+                                code, resume)
+    for cb in list(MlflowDriverCallback.live):
+        if cb.parent_id == parent_id:
+            cb.kill_open_runs()
+    if parent_id is not None:
+        tracker.set_tags(parent_id, {"u2rle.status": "interrupted"})
+        tracker.end_run(parent_id, "KILLED")
+    try:
+        tracker.flush(force=True)
+    except Exception as exc:  # noqa: BLE001 - anything unsent stays queued for the resume
+        log.warning("tracking: %s", exc)
+    pending = len(tracker.queue) if tracker.queue is not None else 0
+    msg = (f"sweep stopped: {why}. Its state is saved; open MLflow runs were ended KILLED"
+           + (f" ({pending} tracking calls queued, sent on resume)" if pending else "")
+           + f".\nResume with:\n  {resume}")
+    return SweepInterrupted(msg, code, resume)
 
 
 # --------------------------------------------------------------------------------------
@@ -120,8 +319,13 @@ class MlflowDriverCallback(Callback):
     """Child runs per trial, created and ended by the driver (FINISHED or FAILED).
 
     Picklable (Tune stores callbacks with the experiment state): the live client is
-    dropped and re-created, and runs are found again by their tags after a restore.
+    dropped and re-created, and runs are found again by their tags after a restore. Runs
+    re-attached after a restore are marked RUNNING again (a stopped sweep ended them
+    KILLED). ``live`` holds the instances of this process (a restored experiment brings
+    its own), so an interrupted driver can end their open runs.
     """
+
+    live: weakref.WeakSet = weakref.WeakSet()
 
     def __init__(self, tracking_uri: str, experiment: str, parent_id: str, base: dict[str, Any],
                  extra_tags: dict[str, str] | None = None) -> None:
@@ -132,21 +336,45 @@ class MlflowDriverCallback(Callback):
         self.sweep_dir = Path(base["sweep_dir"])
         self.extra_tags = dict(extra_tags or {})
         self._runs: dict[str, str] = {}
+        self._ended: set[str] = set()
+        self._reopened: set[str] = set()
         self._tracker: Tracker | None = None
+        MlflowDriverCallback.live.add(self)
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         state["_tracker"] = None
+        state["_reopened"] = set()
         return state
+
+    def __setstate__(self, state: dict) -> None:
+        state.setdefault("_ended", set())
+        state.setdefault("_reopened", set())
+        self.__dict__.update(state)
+        MlflowDriverCallback.live.add(self)
 
     @property
     def tracker(self) -> Tracker:
         if self._tracker is None:
-            self._tracker = Tracker(self.tracking_uri, self.experiment)
+            self._tracker = Tracker.for_sweep(self.tracking_uri, self.experiment, self.sweep_dir / "tracking_queue")
         return self._tracker
+
+    def kill_open_runs(self) -> None:
+        """End the runs of trials still in progress as KILLED (the sweep is stopping)."""
+        for trial_id, run_id in self._runs.items():
+            if trial_id not in self._ended:
+                self.tracker.set_tags(run_id, {"u2rle.status": "killed"})
+                self.tracker.end_run(run_id, "KILLED")
+                self._ended.add(trial_id)
+                self._reopened.discard(trial_id)
 
     def _run_for(self, trial) -> str:
         run_id = self._runs.get(trial.trial_id)
+        if run_id is not None and trial.trial_id not in self._reopened and trial.trial_id in self._ended:
+            self.tracker.reopen(run_id)  # a resumed sweep runs this trial again
+            self._ended.discard(trial.trial_id)
+        if run_id is not None:
+            self._reopened.add(trial.trial_id)
         if run_id is None:
             tags = {"u2rle.role": "trial", "u2rle.trial_id": trial.trial_id, **self.extra_tags}
             params = {k: v for k, v in trial.config.items() if not k.startswith("_")}
@@ -155,6 +383,7 @@ class MlflowDriverCallback(Callback):
                                             reuse_tags={"u2rle.trial_id": trial.trial_id,
                                                         "mlflow.parentRunId": self.parent_id})
             self._runs[trial.trial_id] = run_id
+            self._reopened.add(trial.trial_id)
             try:
                 cfg = resolve_trial_config(self.base, dict(trial.config))
                 self.tracker.log_params(run_id, flatten_params(cfg.resolved()))
@@ -172,7 +401,11 @@ class MlflowDriverCallback(Callback):
 
     def _finish(self, trial, status: str, error: str | None = None) -> None:
         run_id = self._run_for(trial)
-        work = self.sweep_dir / "trials" / trial.trial_id
+        try:
+            work = _pull_trial(self.base, trial.trial_id)
+        except Exception as exc:  # noqa: BLE001 - a missing trial folder must not keep a run RUNNING
+            log.warning("trial %s: could not fetch its folder: %s", trial.trial_id, exc)
+            work = self.sweep_dir / "trials" / trial.trial_id
         tags = {"u2rle.status": status.lower()}
         last = trial.last_result or {}
         if "u2rle_node_id" in last:
@@ -189,6 +422,7 @@ class MlflowDriverCallback(Callback):
         except Exception as exc:  # noqa: BLE001 - artifacts must not keep a run RUNNING
             log.warning("trial %s: could not log artifacts: %s", trial.trial_id, exc)
         self.tracker.end_run(run_id, status)
+        self._ended.add(trial.trial_id)
 
     def on_trial_complete(self, iteration, trials, trial, **info):
         self._finish(trial, "FINISHED")
@@ -340,6 +574,7 @@ def run_sweep(
     extra_tags: dict[str, str] | None = None,
     param_space: dict[str, Any] | None = None,
     variants: dict[str, dict[str, Any]] | None = None,
+    stage_cache: str | Path | None = None,
 ) -> SweepResult:
     """Run (or resume) a sweep; see the module docstring and ``u2rle sweep --help``."""
     import ray
@@ -347,17 +582,18 @@ def run_sweep(
 
     t0 = time.perf_counter()
     space = load_space(space_path)
-    storage = Path(storage).expanduser().resolve()
-    storage.mkdir(parents=True, exist_ok=True)
+    loc = check_storage(storage)  # unwritable, full, missing bucket, bad credentials: refused now
+    storage = local_mirror(loc)
     tracking_uri = tracking_uri or default_tracking_uri(storage)
     experiment = experiment or space.name
     name = resume or name or f"{space.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     sweep_dir = storage / name
-    if resume and not (sweep_dir / "tuner.pkl").is_file():
-        raise FileNotFoundError(f"{sweep_dir}: no sweep named {resume!r} to resume under {storage}")
+    sweep_loc = loc.child(name)
+    if resume and not _sweep_saved(sweep_loc):
+        raise FileNotFoundError(f"{sweep_loc}: no sweep named {resume!r} to resume under {loc}")
     overrides = list(overrides or [])
-    if resume and (sweep_dir / "u2rle_sweep.json").is_file():
-        saved = json.loads((sweep_dir / "u2rle_sweep.json").read_text())
+    saved = read_sweep_record(loc, name) if resume else None
+    if saved:
         overrides = saved["overrides"]
         variants = saved.get("variants") or variants
         space_path = saved["space_path"]
@@ -367,31 +603,37 @@ def run_sweep(
 
     if is_remote_uri(tracking_uri):
         check_tracking_server(tracking_uri)
+    resume_cmd = resume_command(loc, name, tracking_uri if tracking_uri != default_tracking_uri(storage) else None)
     started_ray = _init_ray(address, num_cpus)
+    stop = _StopSignals().__enter__()
+    parent_id, tracker = None, None
     try:
-        if address:
+        if address and not loc.is_remote:
             problems = check_cluster_reach(storage, tracking_uri)
             if problems:
                 raise ClusterUnreachable("the cluster cannot run this sweep:\n  - " + "\n  - ".join(problems))
-        tracker = Tracker(tracking_uri, experiment)
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        tracker = Tracker.for_sweep(tracking_uri, experiment, sweep_dir / "tracking_queue")
+        tracker.on_deadline = lambda: stop.stop(tracker.outage_message())
         parent_tags = {"u2rle.role": role, "u2rle.sweep": name, "u2rle.space": str(space_path)}
         parent_id = tracker.start_run(name, parent_tags, reuse_tags={"u2rle.sweep": name, "u2rle.role": role})
         tracker.log_params(parent_id, {"space_file": str(space_path), "overrides": " ".join(overrides),
                                        **flatten_params(describe(space))})
         tracker.log_artifacts(parent_id, [space_path])
-        sweep_dir.mkdir(parents=True, exist_ok=True)
-        (sweep_dir / "u2rle_sweep.json").write_text(json.dumps(
-            {"space_path": str(Path(space_path).resolve()), "overrides": overrides, "experiment": experiment,
-             "tracking_uri": tracking_uri, "parent_run_id": parent_id, "variants": variants or {}}, indent=2))
+        _save_sweep_file(sweep_loc, sweep_dir, "u2rle_sweep.json",
+                         {"space_path": str(Path(space_path).resolve()), "overrides": overrides,
+                          "experiment": experiment, "tracking_uri": tracking_uri, "parent_run_id": parent_id,
+                          "variants": variants or {}, "cache_uri": _cache_uri(stage_cache, saved)})
 
         base = {"space_path": str(Path(space_path).resolve()), "overrides": overrides, "sweep_dir": str(sweep_dir),
-                "log_level": logging.getLogger().level or None, "variants": variants or {}}
+                "log_level": logging.getLogger().level or None, "variants": variants or {},
+                "sweep_uri": sweep_loc.uri, "cache_uri": _cache_uri(stage_cache, saved)}
         trainable = tune.with_resources(tune.with_parameters(tune_trial, base=base),
                                         {"cpu": space.resources.cpu, "gpu": space.resources.gpu})
         callback = MlflowDriverCallback(tracking_uri, experiment, parent_id, base, extra_tags)
         if resume:
             # the stored run config (and its pickled callback) come back with the experiment
-            tuner = tune.Tuner.restore(str(sweep_dir), trainable=trainable, resume_unfinished=True,
+            tuner = tune.Tuner.restore(sweep_loc.tune_path(), trainable=trainable, resume_unfinished=True,
                                        resume_errored=False)
         else:
             if param_space is not None:  # an explicit variant grid (ablations)
@@ -407,7 +649,7 @@ def run_sweep(
                                             num_samples=num_samples or space.search.num_samples,
                                             search_alg=search_alg, scheduler=_scheduler(space)),
                 run_config=tune.RunConfig(
-                    name=name, storage_path=str(storage), callbacks=[callback],
+                    name=name, storage_path=loc.tune_path(), callbacks=[callback],
                     failure_config=tune.FailureConfig(max_failures=space.failure.max_failures),
                     checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
                     # experiment state reaches the storage every few seconds (Tune's default
@@ -415,6 +657,9 @@ def run_sweep(
                     sync_config=tune.SyncConfig(sync_period=STATE_SYNC_PERIOD_S), verbose=1),
             )
         grid = tuner.fit()
+        if stop.signum is not None or stop.reason is not None or _stopped_trials(grid):
+            stop.note_sigint()
+            raise KeyboardInterrupt
 
         best_trial_id, best_metrics, best_policy = None, {}, None
         candidates = []
@@ -427,7 +672,7 @@ def run_sweep(
             best = min(candidates, key=lambda r: sign * float(r.metrics["objective"]))
             best_trial_id = best.metrics.get("trial_id")
             best_metrics = {k: v for k, v in best.metrics.items() if k not in RAY_BOOKKEEPING}
-            result_json = sweep_dir / "trials" / best_trial_id / "result.json"
+            result_json = _pull_trial(base, best_trial_id) / "result.json"
             best_policy = json.loads(result_json.read_text())["policy"]
         n_errored = sum(1 for r in grid if r.error is not None)
         test_metrics: dict[str, Any] = {}
@@ -439,45 +684,58 @@ def run_sweep(
             tracker.log_metrics(parent_id, {k: v for k, v in best_metrics.items()
                                             if k.startswith(("val/", "val_initial/", "val_refine/", "objective"))})
             if evaluate_test:
-                test_metrics = _evaluate_on_test(sweep_dir / "trials" / best_trial_id, space)
+                test_metrics = _evaluate_on_test(sweep_dir / "trials" / best_trial_id, space, base)
                 tracker.log_metrics(parent_id, test_metrics)
             trial_dir = sweep_dir / "trials" / best_trial_id
             tracker.log_artifacts(parent_id, [trial_dir / "policy_search.json", trial_dir / "policy_heatmap.png",
                                               trial_dir / "depth_error.png", trial_dir / "table.md"], "best_trial")
-        stage_trainings = len(list((sweep_dir / "cache" / "stages").glob("*/DONE")))
+        from pipelines.stage_cache import StageCache
+
+        stage_trainings = len(StageCache(_trial_storage(base)[1]).done_keys())
         summary = {"name": name, "experiment": experiment, "best_trial_id": best_trial_id,
                    "best_policy": best_policy, "best_metrics": best_metrics, "test_metrics": test_metrics,
                    "n_trials": len(grid), "n_errored": n_errored, "stage_trainings": stage_trainings,
                    "wall_s": time.perf_counter() - t0}
-        (sweep_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        _save_sweep_file(sweep_loc, sweep_dir, "summary.json", summary)
         tracker.log_metrics(parent_id, {"time/sweep_wall_s": summary["wall_s"], "cache/stage_trainings":
                                         stage_trainings, "cache/trials": len(grid)})
         tracker.log_artifacts(parent_id, [sweep_dir / "summary.json"])
         tracker.end_run(parent_id, "FINISHED")
+        tracker.drain()  # an outage at the very end: wait for the server (up to the deadline)
         return SweepResult(name, storage, experiment, parent_id, best_trial_id, best_metrics, best_policy,
                            test_metrics, len(grid), n_errored, stage_trainings, summary["wall_s"])
+    except (KeyboardInterrupt, TrackingOutage) as exc:
+        if isinstance(exc, TrackingOutage):
+            stop.reason = stop.reason or str(exc)
+        else:
+            stop.note_sigint()
+        raise _end_interrupted(tracker, parent_id, stop, resume_cmd) from None
     except BaseException:
         try:
-            if "parent_id" in locals():
+            if parent_id is not None:
                 tracker.end_run(parent_id, "FAILED")
         finally:
             raise
     finally:
+        stop.__exit__(None, None, None)
         if started_ray:
             ray.shutdown()
 
 
-def _evaluate_on_test(trial_dir: Path, space: SearchSpace) -> dict[str, float]:
+def _evaluate_on_test(trial_dir: Path, space: SearchSpace, base: dict[str, Any] | None = None
+                      ) -> dict[str, float]:
     """The best trial's stages and policy on the test split, run where the trial's resources are."""
     import ray
 
     @ray.remote(num_cpus=space.resources.cpu, num_gpus=space.resources.gpu)
-    def _eval(path: str) -> dict[str, dict[str, Any]]:
+    def _eval(path: str, base: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
         from pipelines.trial import evaluate_trial
 
+        if base is not None:
+            path = str(_pull_trial(base, Path(path).name, with_stages=True))
         return evaluate_trial(path, "test")
 
-    rows = ray.get(_eval.remote(str(trial_dir)))
+    rows = ray.get(_eval.remote(str(trial_dir), base))
     out: dict[str, float] = {}
     for prefix, row in (("test/", rows.get("merged", {})), ("test_initial/", rows.get("initial", {})),
                         ("test_refine/", rows.get("refine", {}))):
