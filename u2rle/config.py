@@ -45,6 +45,9 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: cannot read ({exc.strerror or exc})") from exc
     try:
         data = yaml.safe_load(text)
+    except yaml.constructor.ConstructorError as exc:  # e.g. !!python/object: files are data, never code
+        raise ConfigError(f"{path}: refused: YAML tags that build Python objects are not allowed "
+                          f"({exc.problem}{exc.problem_mark or ''})") from exc
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: invalid YAML: {exc}") from exc
     if data is None:

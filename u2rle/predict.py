@@ -52,8 +52,8 @@ def load_policy(path: str | Path | None) -> MergePolicy:
     path = Path(path)
     try:
         data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read merge policy ({exc})") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:  # a binary (e.g. pickled) file too
+        raise ValueError(f"{path}: cannot read merge policy, expected JSON ({exc})") from exc
     try:
         if "policy" in data and isinstance(data["policy"], dict):
             return PolicySearchResult.from_dict(data).policy if "table" in data else MergePolicy.from_dict(
