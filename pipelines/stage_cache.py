@@ -36,6 +36,7 @@ import hashlib
 import json
 import logging
 import os
+import socket
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -97,6 +98,21 @@ def stage_key(cfg: TrainConfig) -> tuple[str, dict[str, Any]]:
             identity[f"{field}_sha256"] = file_digest(getattr(cfg, field))
     key = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
     return f"{cfg.stage}-{key}", identity
+
+
+def _logging_epochs(path: Path, report: Callable | None) -> Callable[[dict[str, Any], Path], None]:
+    """Wrap ``report`` to append each epoch trained here to ``<entry>/trained_epochs.jsonl``
+    (an audit trail: a stage resumed after a crash shows which process trained which epoch)."""
+    host = socket.gethostname()
+
+    def _report(record: dict[str, Any], checkpoint: Path) -> None:
+        with open(path / "trained_epochs.jsonl", "a") as fh:
+            fh.write(json.dumps({"epoch": int(record["epoch"]), "pid": os.getpid(), "host": host,
+                                 "time": time.time()}) + "\n")
+        if report is not None:
+            report(record, checkpoint)
+
+    return _report
 
 
 @dataclass
@@ -221,7 +237,8 @@ class StageCache:
             (path / "identity.json").write_text(json.dumps(identity, indent=2, sort_keys=True))
             resume = (path / "last.pt").is_file()
             log.info("stage %s: training into %s%s", cfg.stage, path, " (resuming)" if resume else "")
-            result: TrainResult = train(cfg, path, resume=resume, report=report, progress=progress, keep_last=False)
+            result: TrainResult = train(cfg, path, resume=resume, report=_logging_epochs(path, report),
+                                        progress=progress, keep_last=False)
             tmp = path / ".DONE.tmp"
             tmp.write_text(json.dumps({"best_epoch": result.best_epoch, "best_score": result.best_score,
                                        "config": to_dict(cfg)}, indent=2))
@@ -248,8 +265,9 @@ class StageCache:
                 return self._cache_hit(cfg, key, waited, report)
             path.mkdir(parents=True, exist_ok=True)
             # a claim taken over from a dead node resumes from its last uploaded epoch
-            for name in ("last.pt", "best.pt", "metrics.json"):
-                self.remote.get_file(f"{rel}/{name}", path / name)
+            for name in ("last.pt", "best.pt", "metrics.json", "trained_epochs.jsonl"):
+                if not self.remote.get_file(f"{rel}/{name}", path / name):
+                    (path / name).unlink(missing_ok=True)  # the bucket is the truth, not this node's leftovers
             (path / "identity.json").write_text(json.dumps(identity, indent=2, sort_keys=True))
             self.remote.put_file(f"{rel}/identity.json", path / "identity.json")
             resume = (path / "last.pt").is_file()
@@ -257,7 +275,7 @@ class StageCache:
                      " (resuming)" if resume else "")
 
             def upload_then_report(record: dict[str, Any], checkpoint: Path) -> None:
-                for name in ("best.pt", "metrics.json", "last.pt"):  # last.pt last: a resume needs all three
+                for name in ("trained_epochs.jsonl", "best.pt", "metrics.json", "last.pt"):  # last.pt last
                     if (path / name).is_file():
                         self.remote.put_file(f"{rel}/{name}", path / name)
                 if claim.lost:
@@ -265,8 +283,8 @@ class StageCache:
                 if report is not None:
                     report(record, checkpoint)
 
-            result: TrainResult = train(cfg, path, resume=resume, report=upload_then_report, progress=progress,
-                                        keep_last=False)
+            result: TrainResult = train(cfg, path, resume=resume, report=_logging_epochs(path, upload_then_report),
+                                        progress=progress, keep_last=False)
             tmp = path / ".DONE.tmp"
             tmp.write_text(json.dumps({"best_epoch": result.best_epoch, "best_score": result.best_score,
                                        "config": to_dict(cfg)}, indent=2))
@@ -280,6 +298,16 @@ class StageCache:
             return StageEntry(key, path, result.best_checkpoint, True, waited, result.history)
         finally:
             claim.release()
+
+    def trained_epochs(self, key: str) -> list[dict[str, Any]]:
+        """Who trained which epoch of a stage (``trained_epochs.jsonl``: epoch, pid, host, time)."""
+        if self.remote is not None:
+            got = self.remote.get_bytes(f"stages/{key}/trained_epochs.jsonl")
+            text = got[0].decode() if got else ""
+        else:
+            f = self.entry_dir(key) / "trained_epochs.jsonl"
+            text = f.read_text() if f.is_file() else ""
+        return [json.loads(ln) for ln in text.splitlines() if ln.strip()]
 
     def predictions_path(self, key: str) -> Path:
         return self.root / "predictions" / f"{key}.npz"

@@ -218,7 +218,8 @@ class Tracker:
         if self.outage_since is None:
             self.outage_since = time.monotonic()
             log.warning("tracking server %s unreachable (%s): queueing in %s until it answers (deadline %.0f s)",
-                        self.uri, str(why)[:300], self.queue.ops_path if self.queue else "-", self.deadline_s)
+                        self.uri, str(why)[:300], self.queue.ops_path if self.queue is not None else "-",
+                        self.deadline_s)
 
     def _check_deadline(self) -> None:
         if self.outage_since is None or self.deadline_passed:
@@ -231,8 +232,8 @@ class Tracker:
 
     def outage_message(self) -> str:
         return (f"the MLflow tracking server {self.uri} did not answer for more than {self.deadline_s:.0f} s "
-                f"(U2RLE_TRACKING_DEADLINE_S); {len(self.queue) if self.queue else 0} calls are queued in "
-                f"{self.queue.ops_path if self.queue else '-'} and are sent when it answers again")
+                f"(U2RLE_TRACKING_DEADLINE_S); {len(self.queue) if self.queue is not None else 0} calls are queued in "
+                f"{self.queue.ops_path if self.queue is not None else '-'} and are sent when it answers again")
 
     def _submit(self, op: str, args: list[Any]) -> Any:
         if self.queue is None:

@@ -18,6 +18,8 @@ import yaml
 
 from pipelines.mlflow_server import MlflowServer, free_port
 
+from .test_storage import s3, s3_server  # noqa: F401 - the real local S3 server (fixtures)
+
 ROOT = Path(__file__).resolve().parent.parent
 TINY = {
     "data": "synthetic:n=6,seed=11,val_size=3,test_size=3",
@@ -208,8 +210,10 @@ def _server(tmp_path: Path, port: int) -> MlflowServer:
                         log_path=tmp_path / "server.log")
 
 
-def _assert_complete(url: str, experiment: str, n: int) -> None:
-    """Every run ended FINISHED once, with every per-epoch and final metric, in order."""
+def _assert_complete(url: str, experiment: str, n: int, restarted: bool = False) -> None:
+    """Every run ended FINISHED once, with every per-epoch and final metric, in order
+    (``restarted``: trials stopped by the sweep's stop ran again and replayed their
+    cached epochs, so an epoch may be logged twice, never missing)."""
     client, _ = _runs(url, experiment)
     parents, children = _children(url, experiment)
     assert [p.info.status for p in parents] == ["FINISHED"]
@@ -218,10 +222,15 @@ def _assert_complete(url: str, experiment: str, n: int) -> None:
     for c in children:
         assert c.info.status == "FINISHED", c.data.tags
         for stage in ("initial", "refine"):
-            hist = client.get_metric_history(c.info.run_id, f"{stage}/epoch")
-            assert sorted(m.value for m in hist) == [1.0, 2.0]  # every epoch of both stages arrived
-            by_step = sorted(hist, key=lambda m: m.step)
-            assert [m.value for m in by_step] == [1.0, 2.0]  # and in order
+            hist = sorted(client.get_metric_history(c.info.run_id, f"{stage}/epoch"), key=lambda m: m.step)
+            values = [m.value for m in hist]
+            if restarted:
+                assert set(values) == {1.0, 2.0}, values  # every epoch of both stages arrived
+                assert all(b == a + 1 or b == 1.0 for a, b in zip(values, values[1:], strict=False)), values
+            else:
+                assert values == [1.0, 2.0]
+            stamps = [m.timestamp for m in hist]
+            assert stamps == sorted(stamps)  # replayed in the order they were logged
         assert "val/depth_err_mean" in c.data.metrics and "merge/u_threshold" in c.data.metrics
         assert c.data.params["sampled.refine.loss.nu"] in ("2.0", "3.0")
 
@@ -288,7 +297,7 @@ def test_an_outage_past_the_retry_budget_is_queued_stopped_at_the_deadline_and_r
                            capture_output=True, text=True, timeout=400)
         assert r.returncode == 0, r.stderr[-3000:]
         assert "replaying" in r.stderr
-        _assert_complete(srv.url, "outagelong", 2)
+        _assert_complete(srv.url, "outagelong", 2, restarted=True)
         assert not queue.read_text().strip()  # everything was sent
     finally:
         srv.stop()
@@ -364,3 +373,103 @@ def test_no_unsafe_loader_and_servers_on_loopback_in_the_code():
     parser = argparse.ArgumentParser()
     add_pipeline_commands(parser.add_subparsers(dest="command"))
     assert parser.parse_args(["mlflow-server"]).host == "127.0.0.1"
+
+
+# --------------------------------------------------------------------------------------
+# A worker node dies mid-trial; two sweeps share one stage cache
+# --------------------------------------------------------------------------------------
+def _epochs_trained(cache_root: Path) -> dict[str, list[tuple[int, int]]]:
+    """Per stage entry: (epoch, pid) of every epoch actually trained (cache hits add none)."""
+    import json
+
+    out = {}
+    for f in sorted((cache_root / "stages").glob("*/trained_epochs.jsonl")):
+        out[f.parent.name] = [(r["epoch"], r["pid"]) for r in map(json.loads, f.read_text().splitlines())]
+    return out
+
+
+@pytest.mark.slow
+def test_worker_node_dies_mid_trial_and_the_retry_resumes_from_its_last_epoch(tmp_path):
+    import threading
+
+    import ray
+    from ray.cluster_utils import Cluster
+
+    from pipelines.sweep import run_sweep
+
+    space = _space(tmp_path, "nodedeath", [2.0, 3.0])
+    data = yaml.safe_load(space.read_text())
+    data["trial"]["refine"] = {"optim": {"epochs": 3}}
+    data["search"]["max_concurrent"] = 2
+    data["failure"] = {"max_failures": 2}
+    space.write_text(yaml.safe_dump(data))
+    storage = tmp_path / "sweeps"
+    cache = storage / "nd" / "cache"
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    worker = cluster.add_node(num_cpus=1)
+    removed: list[int] = []
+    stop = threading.Event()
+
+    def remove_worker_mid_refinement() -> None:
+        raylet = worker.all_processes["raylet"][0].process.pid
+        while not stop.wait(0.3):
+            on_worker = _descendants(raylet)
+            for stage, rows in _epochs_trained(cache).items():
+                if stage.startswith("refine-") and rows and rows[-1][1] in on_worker:
+                    removed.append(rows[-1][1])
+                    cluster.remove_node(worker, allow_graceful=False)
+                    return
+
+    killer = threading.Thread(target=remove_worker_mid_refinement, daemon=True)
+    try:
+        ray.init(address=cluster.address)
+        killer.start()
+        res = run_sweep(space, tracking_uri=uri, storage=storage, name="nd", address=cluster.address,
+                        evaluate_test=False)
+    finally:
+        stop.set()
+        killer.join(timeout=30)
+        ray.shutdown()
+        cluster.shutdown()
+    assert removed, "the worker node was never removed mid-trial"
+    assert res.n_trials == 2 and res.n_errored == 0
+    parents, children = _children(uri, "nodedeath")
+    ids = [c.data.tags["u2rle.trial_id"] for c in children]
+    assert len(ids) == len(set(ids)) == 2 and all(c.info.status == "FINISHED" for c in children)
+    trained = _epochs_trained(cache)
+    # one shared initial stage (2 epochs) and two refinement stages (3 epochs each), every
+    # epoch trained exactly once: the retried trial took the initial stage from the cache and
+    # resumed its refinement after the last epoch the dead node finished
+    assert sorted(len(v) for v in trained.values()) == [2, 3, 3]
+    assert sum(len(v) for v in trained.values()) == 8
+    for rows in trained.values():
+        assert [e for e, _ in rows] == list(range(1, len(rows) + 1))
+    resumed = [rows for rows in trained.values() if removed[0] in {p for _, p in rows}]
+    assert len(resumed) == 1 and len({p for _, p in resumed[0]}) == 2  # begun on the dead node, ended elsewhere
+
+
+@pytest.mark.slow
+def test_two_sweeps_share_one_stage_cache_on_s3_and_train_each_stage_once(tmp_path, s3):  # noqa: F811
+    from pipelines.stage_cache import StageCache
+
+    # both sweeps: the same initial stage; refinement nu=2 in both, nu=3 only in the second
+    a = _space(tmp_path, "share_a", [2.0])
+    b = _space(tmp_path, "share_b", [2.0, 3.0])
+    for p in (a, b):
+        p.write_text(p.read_text().replace("epochs: 2", "epochs: 1"))
+    cache = f"s3://{s3}/shared-cache"
+    env = _env()
+    procs = []
+    for space, name in ((a, "sa"), (b, "sb")):
+        log = tmp_path / f"{name}.log"
+        procs.append((_popen(["sweep", "--space", str(space), "--storage", f"s3://{s3}/sweeps", "--name", name,
+                              "--stage-cache", cache, "--tracking-uri", f"sqlite:///{tmp_path / (name + '.db')}",
+                              "--num-cpus", "1", "--no-test"], env, tmp_path, log), log))
+    for proc, log in procs:
+        assert proc.wait(timeout=400) == 0, log.read_text()[-3000:]
+    sc = StageCache(cache)
+    keys = sc.done_keys()
+    assert len(keys) == 3  # initial, refine nu=2, refine nu=3
+    for key in keys:
+        assert [r["epoch"] for r in sc.trained_epochs(key)] == [1], key  # trained once, by one sweep

@@ -275,6 +275,8 @@ def test_a_killed_claimants_lease_expires_and_another_node_resumes(s3, tmp_path)
     assert entry.wait_s <= time.monotonic() - t0 and entry.wait_s < 30
     assert store.exists(f"stages/{key}/DONE") and not store.exists(f"stages/{key}.claim")
     assert len(json.loads(store.get_bytes(f"stages/{key}/metrics.json")[0])["epochs"]) == 2
+    trained = StageCache(cache).trained_epochs(key)  # epoch 1 by the dead node, epoch 2 here: none twice
+    assert [(r["epoch"], r["pid"]) for r in trained] == [(1, proc.pid), (2, os.getpid())]
 
 
 # --------------------------------------------------------------------------------------
