@@ -94,9 +94,18 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_mlflow_server)
 
 
+def _raise_interrupt_on_sigterm() -> None:
+    """SIGTERM stops a command like Ctrl-C does (its cleanup runs, its runs end KILLED)."""
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+
+
 def _cmd_trial(args: argparse.Namespace) -> int:
     from pipelines.local import run_local_trial
 
+    _raise_interrupt_on_sigterm()
     res = run_local_trial(args.space, overrides=args.overrides, tracking_uri=args.tracking_uri,
                           experiment=args.experiment, storage=args.storage, name=args.name,
                           point=args.point, use_cache=not args.no_cache, progress=args.progress)
@@ -153,11 +162,16 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 def _cmd_ablate(args: argparse.Namespace) -> int:
     from pipelines.ablation import run_ablation
+    from pipelines.sweep import SweepInterrupted
 
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else None
-    res = run_ablation(args.space, seeds=seeds, tracking_uri=args.tracking_uri, storage=args.storage,
-                       experiment=args.experiment, name=args.name, out=args.out, address=args.address,
-                       overrides=args.overrides, num_cpus=args.num_cpus)
+    try:
+        res = run_ablation(args.space, seeds=seeds, tracking_uri=args.tracking_uri, storage=args.storage,
+                           experiment=args.experiment, name=args.name, out=args.out, address=args.address,
+                           overrides=args.overrides, num_cpus=args.num_cpus)
+    except SweepInterrupted as exc:
+        print(f"u2rle ablate: {exc}", file=sys.stderr, flush=True)
+        return exc.exit_code
     print(res.report_path.read_text())
     print(f"report: {res.report_path}")
     return 0

@@ -44,7 +44,7 @@ def run_local_trial(space_path: str | Path, overrides: list[str] = (), tracking_
                         report=report, progress=progress)
     except BaseException as exc:
         tracker.set_tags(run_id, {"u2rle.error": f"{type(exc).__name__}: {exc}"})
-        tracker.end_run(run_id, "FAILED")
+        tracker.end_run(run_id, "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
         raise
     tracker.log_artifacts(run_id, res.artifacts + [str(workdir / "trial.json"), str(workdir / "result.json")])
     tracker.end_run(run_id, "FINISHED")

@@ -437,27 +437,42 @@ class MlflowDriverCallback(Callback):
 # --------------------------------------------------------------------------------------
 # Cluster checks
 # --------------------------------------------------------------------------------------
-def check_cluster_reach(storage: Path, tracking_uri: str) -> list[str]:
+def check_cluster_reach(storage: Path | StorageLocation, tracking_uri: str) -> list[str]:
     """Problems that would stop remote workers from using the storage or the tracking store.
 
-    A probe file written by the driver must be visible on every alive node, and an HTTP
-    tracking server must answer from every node. A local sqlite/file store is refused
-    when the probe file is not visible everywhere. Returns the problems (empty: fine).
+    A probe file (an object, on a bucket) written by the driver must be visible on every
+    alive node, and an HTTP tracking server must answer from every node. A local
+    sqlite/file store is refused when the probe file is not visible everywhere. Returns
+    the problems (empty: fine).
     """
     import ray
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    probe = storage / f".u2rle-probe-{uuid.uuid4().hex}"
-    probe.write_text("u2rle")
+    bucket = storage if isinstance(storage, StorageLocation) and storage.is_remote else None
+    probe_name = f".u2rle-probe-{uuid.uuid4().hex}"
+    if bucket is not None:
+        bucket.store().put_bytes(probe_name, b"u2rle")
+        probe = Path(probe_name)
+    else:
+        storage = Path(storage.local) if isinstance(storage, StorageLocation) else Path(storage)
+        probe = storage / probe_name
+        probe.write_text("u2rle")
     sqlite_path = tracking_uri[len("sqlite:///"):] if tracking_uri.startswith("sqlite:///") else None
     if tracking_uri.startswith("file:"):
         sqlite_path = tracking_uri[len("file://"):]
 
     @ray.remote(num_cpus=0)
-    def look(path: str, db_dir: str | None, uri: str | None) -> dict[str, Any]:
+    def look(path: str, db_dir: str | None, uri: str | None, s3: str | None = None) -> dict[str, Any]:
         import urllib.request
 
-        out: dict[str, Any] = {"node": socket.gethostname(), "storage": Path(path).is_file()}
+        if s3 is not None:
+            try:
+                seen = parse_storage(s3).store().exists(path)
+            except Exception as exc:  # noqa: BLE001 - no credentials / endpoint on that node
+                seen, path = False, f"{path} ({exc})"
+        else:
+            seen = Path(path).is_file()
+        out: dict[str, Any] = {"node": socket.gethostname(), "storage": seen}
         if db_dir is not None:
             out["tracking"] = Path(db_dir).is_dir()
         if uri is not None:
@@ -477,10 +492,13 @@ def check_cluster_reach(storage: Path, tracking_uri: str) -> list[str]:
             strategy = NodeAffinitySchedulingStrategy(node_id=n["NodeID"], soft=False)
             refs.append(look.options(scheduling_strategy=strategy).remote(
                 str(probe), str(Path(sqlite_path).parent) if sqlite_path else None,
-                tracking_uri if is_remote_uri(tracking_uri) else None))
+                tracking_uri if is_remote_uri(tracking_uri) else None, bucket.uri if bucket else None))
         for n, res in zip(nodes, ray.get(refs, timeout=120), strict=True):
             where = f"node {n['NodeID'][:8]} ({n.get('NodeManagerAddress')})"
-            if not res["storage"]:
+            if not res["storage"] and bucket is not None:
+                problems.append(f"{where} cannot read the bucket {bucket.uri}: give every node the AWS_* "
+                                "variables (credentials, AWS_ENDPOINT_URL) and network access to the store")
+            elif not res["storage"]:
                 problems.append(f"{where} cannot see the storage path {storage}: use a shared file system "
                                 "(NFS, Lustre...) mounted at the same path on every node")
             if "tracking" in res and not res["tracking"]:
@@ -489,7 +507,10 @@ def check_cluster_reach(storage: Path, tracking_uri: str) -> list[str]:
                                 + ": start an HTTP tracking server (mlflow server --host ...) and pass "
                                   "--tracking-uri http://HOST:PORT")
     finally:
-        probe.unlink(missing_ok=True)
+        if bucket is not None:
+            bucket.store().delete(probe_name)
+        else:
+            probe.unlink(missing_ok=True)
     return problems
 
 
@@ -608,8 +629,8 @@ def run_sweep(
     stop = _StopSignals().__enter__()
     parent_id, tracker = None, None
     try:
-        if address and not loc.is_remote:
-            problems = check_cluster_reach(storage, tracking_uri)
+        if address:
+            problems = check_cluster_reach(loc if loc.is_remote else storage, tracking_uri)
             if problems:
                 raise ClusterUnreachable("the cluster cannot run this sweep:\n  - " + "\n  - ".join(problems))
         sweep_dir.mkdir(parents=True, exist_ok=True)

@@ -324,3 +324,22 @@ def test_sweep_with_s3_storage_keeps_its_state_in_the_bucket(s3, tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     children = [r for r in client.search_runs([exp.experiment_id]) if r.data.tags.get("u2rle.role") == "trial"]
     assert len(children) == 2
+
+
+@pytest.mark.slow
+def test_mlflow_server_keeps_artifacts_in_the_bucket(s3, tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    from pipelines.mlflow_server import MlflowServer
+
+    with MlflowServer(f"sqlite:///{tmp_path / 'm.db'}", f"s3://{s3}/mlartifacts",
+                      log_path=tmp_path / "server.log") as srv:
+        client = MlflowClient(srv.url)
+        run = client.create_run(client.create_experiment("art"))
+        f = tmp_path / "table.md"
+        f.write_text("| a |\n")
+        client.log_artifact(run.info.run_id, str(f))
+        assert [a.path for a in client.list_artifacts(run.info.run_id)] == ["table.md"]
+    keys = ObjectStore(s3, "mlartifacts").list()
+    assert [k for k in keys if k.endswith("/artifacts/table.md")], keys  # stored in the bucket, via the server
+    assert not (tmp_path / "s3:").exists()
