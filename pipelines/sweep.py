@@ -222,13 +222,15 @@ def _sweep_saved(sweep_loc: StorageLocation) -> bool:
     return (Path(sweep_loc.local) / "tuner.pkl").is_file()
 
 
-def resume_command(storage: StorageLocation, name: str, tracking_uri: str | None) -> str:
+def resume_command(storage: StorageLocation, name: str, tracking_uri: str | None, address: str | None = None) -> str:
     """The exact command that continues a stopped sweep."""
     import shlex
 
     cmd = ["u2rle", "sweep", "--resume", name, "--storage", storage.uri]
     if tracking_uri:
         cmd += ["--tracking-uri", tracking_uri]
+    if address:
+        cmd += ["--address", address]
     return shlex.join(cmd)
 
 
@@ -624,7 +626,8 @@ def run_sweep(
 
     if is_remote_uri(tracking_uri):
         check_tracking_server(tracking_uri)
-    resume_cmd = resume_command(loc, name, tracking_uri if tracking_uri != default_tracking_uri(storage) else None)
+    resume_cmd = resume_command(loc, name, tracking_uri if tracking_uri != default_tracking_uri(storage) else None,
+                                address)
     started_ray = _init_ray(address, num_cpus)
     stop = _StopSignals().__enter__()
     parent_id, tracker = None, None

@@ -243,9 +243,11 @@ def test_a_30s_tracking_outage_is_carried_by_the_client_retries(tmp_path):
     srv = _server(tmp_path, port).start()
     driver = None
     try:
+        # MLflow's default number of retries; a backoff factor of 1 (default 2) only shortens the
+        # wait between the server's return and the client's next try
         driver = _popen(["sweep", "--space", str(space), "--tracking-uri", srv.url, "--storage",
-                         str(tmp_path / "sweeps"), "--name", "o30", "--num-cpus", "1", "--no-test"], _env(),
-                        tmp_path, log)
+                         str(tmp_path / "sweeps"), "--name", "o30", "--num-cpus", "1", "--no-test"],
+                        _env(MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR="1"), tmp_path, log)
         _wait(lambda: _trial_running_with_an_epoch(srv.url, "outage30"), "a trial in progress", proc=driver,
               log=log)
         srv.stop()
