@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from pipelines.space import load_space
+from pipelines.storage import check_storage
 from pipelines.tracking import Tracker, default_tracking_uri, flatten_params
 from pipelines.trial import TrialResult, run_trial
 
@@ -26,6 +27,7 @@ def run_local_trial(space_path: str | Path, overrides: list[str] = (), tracking_
         params = points[0] if points else {}
     cfg = space.trial_config(params, list(overrides))
     storage = Path(storage)
+    check_storage(storage)  # a folder only (an s3:// URI here would become a local "s3:" folder)
     name = name or f"{space.name}-trial-{time.strftime('%Y%m%d-%H%M%S')}"
     workdir = storage / "trials" / name
     tracker = Tracker(tracking_uri or default_tracking_uri(storage), experiment or space.name)

@@ -50,6 +50,9 @@ DEFAULT_LEASE_S = 60.0
 MIN_FREE_BYTES = 256 * 2**20
 
 
+_SCHEME_PARTS = {"s3:", "s3a:", "gs:", "gcs:", "az:", "abfs:", "hdfs:", "http:", "https:", "file:"}
+
+
 def lease_seconds() -> float:
     """The stage-claim lease: ``U2RLE_LEASE_S`` seconds (default 60)."""
     return float(os.environ.get("U2RLE_LEASE_S", DEFAULT_LEASE_S))
@@ -111,6 +114,10 @@ def parse_storage(value: str | Path | StorageLocation) -> StorageLocation:
     if "://" in text:
         raise StorageUnusable(f"{text}: unsupported storage scheme (use a folder or s3://BUCKET/PREFIX)")
     path = Path(text).expanduser().resolve()
+    mangled = [part for part in path.parts if part.lower() in _SCHEME_PARTS]
+    if mangled:  # Path("s3://b/x") is "s3:/b/x": a URI that lost a slash, never a folder to create
+        raise StorageUnusable(f"{text}: looks like a URI turned into a path ({mangled[0]!r} folder); pass it "
+                              "as s3://BUCKET/PREFIX to a command that accepts object storage")
     return StorageLocation(str(path), local=path)
 
 

@@ -90,6 +90,8 @@ def test_parse_storage(tmp_path):
         parse_storage("s3://ab/x")
     with pytest.raises(StorageUnusable, match="unsupported storage scheme"):
         parse_storage("gs://bucket/x")  # never a local folder named "gs:"
+    with pytest.raises(StorageUnusable, match="looks like a URI turned into a path"):
+        parse_storage(Path("s3://bucket/x"))  # what a pathlib.Path makes of the URI: "s3:/bucket/x"
 
 
 def _mount_tmpfs(path: Path, options: str) -> bool:
