@@ -475,3 +475,24 @@ def test_two_sweeps_share_one_stage_cache_on_s3_and_train_each_stage_once(tmp_pa
     assert len(keys) == 3  # initial, refine nu=2, refine nu=3
     for key in keys:
         assert [r["epoch"] for r in sc.trained_epochs(key)] == [1], key  # trained once, by one sweep
+
+
+def test_outage_journal_survives_a_restart_and_keeps_order(tmp_path):
+    from pipelines.tracking import OutageQueue
+
+    q = OutageQueue(tmp_path / "q")
+    q.append("start_run", ["t1", {}, None, {}, "pending-1"])
+    q.append("log_metrics", ["pending-1", [["objective", 0.5, 1000, 1]]])
+    q.append("end_run", ["pending-1", "FINISHED", 2000])
+    q.mark_done(0)
+    q.alias("pending-1", "abc123")
+    with open(q.ops_path, "a") as fh:
+        fh.write('{"seq": 3, "op": "set_ta')  # a crash in the middle of a write
+    again = OutageQueue(tmp_path / "q")  # what a restarted driver reads
+    assert [(seq, op) for seq, op, _ in again.entries()] == [(1, "log_metrics"), (2, "end_run")]
+    assert again.resolve("pending-1") == "abc123" and again.resolve("other") == "other"
+    again.mark_done(1)
+    again.mark_done(2)
+    assert len(again) == 0 and again.ops_path.read_text() == ""
+    again.append("set_tags", ["abc123", {"a": "b"}])
+    assert OutageQueue(tmp_path / "q").entries() == [(3, "set_tags", ["abc123", {"a": "b"}])]
