@@ -51,7 +51,7 @@ def stub_trial(config: TrialConfig, workdir: str | Path, cache_root: str | Path 
         if report is not None:
             report({"refine/epoch": float(e), f"refine/val_merged/{name}": value, "objective": value}, None)
     metrics = {f"val/{name}": value, "val/depth_err_mean": value, "objective": value,
-               "merge/u_threshold": 0.2, "merge/distance_threshold": 5.0}
+               "merge/u_threshold": 0.2, "merge/distance_threshold": 5.0, "time/trial_s": 0.0}
     (work / "result.json").write_text(json.dumps({"metrics": metrics, "policy": {
         "u_threshold": 0.2, "distance_threshold": 5.0, "mode": "u2rle", "heads": "floor"},
         "objective": name, "stages": {}}, indent=2))
