@@ -131,3 +131,64 @@ def test_evaluate_caches_predictions(checkpoints, tmp_path, monkeypatch):
                                  policy=MergePolicy(u_threshold=0.0, distance_threshold=0.0))
     assert again.rows["merged"]["merged_frac"] == pytest.approx(1.0)
     np.testing.assert_allclose(again.rows["merged"]["depth_err_mean"], again.rows["refine"]["depth_err_mean"])
+
+
+def test_batched_folder_fp32_json_equals_single_image_json(checkpoints, zind_root, tmp_path):
+    """A folder in batches of 2 (background decoding, refinement on a subset of a batch)
+    writes byte for byte the JSON of one-image runs."""
+    from u2rle.data.sample import read_panorama
+    from u2rle.merge import MergePolicy
+    from u2rle.predict import Predictor, predict_files
+
+    panos = sorted((zind_root / "000" / "panos").glob("*.jpg"))[:5]  # 5: the last batch is partial
+    folder = tmp_path / "panos"
+    folder.mkdir()
+    for p in panos:
+        (folder / p.name).symlink_to(p)
+    # a distance-only policy whose threshold sits between the panoramas' farthest walls:
+    # some panoramas merge columns, others skip the refinement forward pass
+    initial_only = Predictor(checkpoints["initial"], precision="fp32")
+    farthest = [float(initial_only.predict_image(read_panorama(p)).depth_m.max()) for p in panos]
+    threshold = float(np.median(farthest))
+    policy = tmp_path / "policy.json"
+    policy.write_text(json.dumps({"u_threshold": 0.0, "distance_threshold": threshold, "mode": "distance"}))
+    common = ["--initial", str(checkpoints["initial"]), "--refine", str(checkpoints["refine"]), "--policy",
+              str(policy), "--precision", "fp32", "--no-overlays"]
+    assert main(["predict", str(folder), "--out", str(tmp_path / "batched"), "--batch-size", "2",
+                 "--workers", "2", *common]) == 0
+    one = Predictor(checkpoints["initial"], checkpoints["refine"], MergePolicy(0.0, threshold, "distance"),
+                    precision="fp32")
+    for p in panos:  # one image per call, as before batching
+        assert predict_files(one, [p], tmp_path / "single", batch_size=1, workers=0, overlays=False) == {str(p): "ok"}
+    stages = []
+    for p in panos:
+        batched = (tmp_path / "batched" / f"{p.stem}.json").read_text()
+        single = (tmp_path / "single" / f"{p.stem}.json").read_text()
+        assert batched.replace(str(folder / p.name), str(p)) == single, p.name
+        stages.append(json.loads(single)["stages"][1])
+        assert not (tmp_path / "batched" / f"{p.stem}_overlay.png").exists()
+    assert "refine" in stages and any("skipped" in s for s in stages), stages
+
+
+def test_collect_images_reads_folders_sorted_and_keeps_missing_files(tmp_path):
+    from u2rle.predict import collect_images
+
+    (tmp_path / "b.PNG").write_bytes(b"x")
+    (tmp_path / "a.jpg").write_bytes(b"x")
+    (tmp_path / "notes.txt").write_text("x")
+    (tmp_path / "sub").mkdir()
+    missing = tmp_path / "missing.jpg"
+    assert collect_images([tmp_path, missing]) == [tmp_path / "a.jpg", tmp_path / "b.PNG", missing]
+
+
+def test_auto_precision_follows_the_hardware(monkeypatch):
+    from u2rle import runtime
+
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(runtime, "cpu_flags", lambda: {"avx2", "avx512f"})
+    assert runtime.bf16_support(cpu) is None and runtime.resolve_precision("auto", cpu) == "fp32"
+    monkeypatch.setattr(runtime, "cpu_flags", lambda: {"avx2", "amx_bf16", "amx_tile"})
+    assert "amx_bf16" in runtime.bf16_support(cpu) and runtime.resolve_precision("auto", cpu) == "bf16"
+    assert runtime.resolve_precision("fp32", cpu) == "fp32"
+    with pytest.raises(ValueError, match="precision"):
+        runtime.resolve_precision("int8", cpu)

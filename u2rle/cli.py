@@ -4,7 +4,7 @@
     u2rle train    --stage initial --data synthetic:n=2000,seed=0 --width 512 --backbone resnet50 \\
                    --compression cphc --epochs 20 --batch-size 8 --out runs/initial
     u2rle evaluate --initial runs/initial/best.pt --refine runs/refine/best.pt --data SPEC --split test
-    u2rle predict  IMAGE... --initial CKPT [--refine CKPT] --out DIR [--camera-height 1.6]
+    u2rle predict  IMAGE_OR_DIR... --initial CKPT [--refine CKPT] --out DIR [--camera-height 1.6]
     u2rle trial    --space search_spaces/debug.yaml [--set key=value] [--tracking-uri URI]
     u2rle sweep    --space search_spaces/debug.yaml [--tracking-uri URI] [--storage DIR] [--address ADDR]
     u2rle ablate   --space search_spaces/ablation.yaml [--seeds 0,1,2] --out DIR
@@ -167,7 +167,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _add_predict(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("predict", help="floor polygon and area of your panoramas",
                        description="Predict the layout of 2:1 panoramas (JPEG/PNG).")
-    p.add_argument("images", nargs="+", type=Path)
+    p.add_argument("images", nargs="+", type=Path, help="image files and/or folders of images")
     p.add_argument("--initial", type=Path, required=True, help="initial-stage checkpoint")
     p.add_argument("--refine", type=Path, help="refinement-stage checkpoint (two-stage when given)")
     p.add_argument("--out", type=Path, required=True)
@@ -175,9 +175,18 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", type=Path, help="merge policy JSON (e.g. a sweep's best policy)")
     p.add_argument("--gt", type=Path, help="ground-truth label (.txt corners or .json) or a folder of them")
     p.add_argument("--width", type=int, help="model input width (default: the training width)")
-    p.add_argument("--precision", choices=["fp32", "bf16", "fp16"], default="fp32")
-    p.add_argument("--channels-last", action="store_true")
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"], default="auto",
+                   help="auto: bf16 where the CPU (AMX/AVX512-BF16) or GPU (compute capability >= 8.0) "
+                        "runs it in hardware, else fp32")
+    p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
+                   help="NHWC tensors (default: on with bf16/fp16, off in fp32)")
     p.add_argument("--device", default="auto")
+    p.add_argument("--batch-size", type=int, help="panoramas per forward pass (default: 16 on CUDA, 4 on the CPU)")
+    p.add_argument("--workers", type=int, default=2, help="background image decoders (0: none)")
+    p.add_argument("--loader", choices=["thread", "process"], default="thread",
+                   help="decode in threads or in DataLoader processes")
+    p.add_argument("--no-overlays", dest="overlays", action="store_false",
+                   help="write the JSON only (no overlay or top-down pictures)")
     p.add_argument("--always-refine", action="store_true",
                    help="run the refinement stage even where no column would be merged (same result, slower)")
     p.set_defaults(func=_cmd_predict)
@@ -189,7 +198,9 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     predictor = Predictor(args.initial, args.refine, load_policy(args.policy), width=args.width, device=args.device,
                           precision=args.precision, channels_last=args.channels_last,
                           always_refine=args.always_refine)
-    status = predict_files(predictor, args.images, args.out, args.camera_height, args.gt)
+    status = predict_files(predictor, args.images, args.out, args.camera_height, args.gt,
+                           batch_size=args.batch_size, workers=args.workers, loader=args.loader,
+                           overlays=args.overlays)
     failed = {k: v for k, v in status.items() if v != "ok"}
     for image, msg in failed.items():
         print(f"u2rle predict: {image}: {msg}" if not msg.startswith(image) else f"u2rle predict: {msg}",

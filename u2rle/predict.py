@@ -1,7 +1,8 @@
 """Layout of your own panoramas: floor polygon and area in metres.
 
-    u2rle predict room1.jpg room2.png --initial runs/initial/best.pt \\
-        --refine runs/refine/best.pt --out predictions/ [--camera-height 1.6] [--policy policy.json]
+    u2rle predict room1.jpg room2.png panos/ --initial runs/initial/best.pt \\
+        --refine runs/refine/best.pt --out predictions/ [--camera-height 1.6] [--policy policy.json] \\
+        [--batch-size 4] [--precision auto|fp32|bf16] [--no-overlays]
 
 For each image ``NAME`` it writes ``NAME.json`` (per-column boundaries, depth, sigma and
 uncertainty, merged columns, floor polygon, area, heights, the merge policy),
@@ -12,13 +13,19 @@ truth when ``--gt`` gives a label). A single panorama has no scale: distances as
 camera height given (default 1.6 m). Without ``--refine`` the initial stage alone is used.
 An image that cannot be read or is not 2:1 is reported and skipped; the exit code is 1
 when any image failed.
+
+A folder is read in background threads (decode + resize) while the network runs, in
+batches; the refinement stage runs only on the panoramas whose policy merges a column.
+fp32 results do not depend on the batch (see :class:`Predictor`).
 """
 
 from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,10 +41,11 @@ from u2rle.data.sample import read_panorama, resize_panorama
 from u2rle.inference import forward_images
 from u2rle.merge import MergePolicy, PolicySearchResult, uncertainty_m
 from u2rle.metrics import MAX_DEPTH_M, estimate_ceiling_height_m, iou_2d
-from u2rle.runtime import resolve_device
+from u2rle.runtime import resolve_device, resolve_precision
 from u2rle.train import model_from_checkpoint
 
-__all__ = ["Predictor", "LayoutPrediction", "load_policy", "predict_files"]
+__all__ = ["Predictor", "LayoutPrediction", "load_policy", "predict_files", "collect_images", "iter_images",
+           "write_outputs"]
 
 log = logging.getLogger(__name__)
 
@@ -116,13 +124,21 @@ class Predictor:
         refine: refinement-stage checkpoint, or ``None`` for the initial stage alone.
         policy: the merge policy (default: the paper's thresholds 0.2 m / 5 m).
         width: input width (default: the width the initial stage was trained at).
+        precision: ``fp32``, ``bf16``, ``fp16`` (CUDA) or ``auto`` (bf16 where the device
+            runs it in hardware, see :func:`u2rle.runtime.bf16_support`).
+        channels_last: NHWC tensors; ``None`` = on with bf16/fp16, off in fp32.
         always_refine: run the refinement stage even when the policy would merge no
             column of a panorama (by default that forward pass is skipped: same output).
+
+    In fp32 a batch goes through the network one panorama at a time: oneDNN's batched
+    kernels change the last bits of a result (~2e-7 rad here) and the JSON writes six
+    digits, so this keeps a panorama's output independent of its batch. bf16/fp16 batches
+    run as one tensor.
     """
 
     def __init__(self, initial: str | Path, refine: str | Path | None = None, policy: MergePolicy | None = None,
                  width: int | None = None, device: str = "auto", precision: str = "fp32",
-                 channels_last: bool = False, always_refine: bool = False) -> None:
+                 channels_last: bool | None = False, always_refine: bool = False) -> None:
         self.device = resolve_device(device)
         self.initial, ckpt = model_from_checkpoint(initial, self.device)
         if "sigma" not in self.initial.outputs:
@@ -132,32 +148,73 @@ class Predictor:
             self.refine, _ = model_from_checkpoint(refine, self.device)
         self.width = int(width or ckpt["config"].get("width", 1024))
         self.policy = policy or MergePolicy()
-        self.precision = precision
-        self.channels_last = channels_last
+        self.precision = resolve_precision(precision, self.device)
+        self.channels_last = (self.precision != "fp32") if channels_last is None else bool(channels_last)
         self.always_refine = always_refine
-        if channels_last:
+        if self.channels_last:
             for m in (self.initial, self.refine):
                 if m is not None:
                     m.to(memory_format=torch.channels_last)
 
+    @property
+    def default_batch_size(self) -> int:
+        """Panoramas per forward pass when none is given: 16 on CUDA, 4 on the CPU."""
+        return 16 if self.device.type == "cuda" else 4
+
+    def prepare(self, image: np.ndarray) -> np.ndarray:
+        """A uint8 RGB panorama of any 2:1 size resized to the model width ``(W/2, W, 3)``."""
+        return resize_panorama(image, self.width)
+
+    def _forward(self, model: torch.nn.Module, x: torch.Tensor) -> list[dict[str, np.ndarray]]:
+        """Per-panorama outputs ``[{key: (W,)}]`` of ``x`` ``(B, 3, H, W)`` uint8."""
+        if self.precision == "fp32":
+            outs = [forward_images(model, x[i : i + 1], self.device, self.precision, self.channels_last)
+                    for i in range(len(x))]
+            return [{k: v[0] for k, v in o.items()} for o in outs]
+        out = forward_images(model, x, self.device, self.precision, self.channels_last)
+        return [{k: v[i] for k, v in out.items()} for i in range(len(x))]
+
     def predict_image(self, image: np.ndarray, camera_height_m: float = DEFAULT_CAMERA_HEIGHT_M) -> LayoutPrediction:
         """Predict one uint8 RGB panorama ``(H, 2H, 3)`` of any size."""
-        if not camera_height_m > 0:
-            raise ValueError(f"camera height must be positive, got {camera_height_m}")
-        img = resize_panorama(image, self.width)
-        x = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))[None]  # (1, 3, H, W) uint8
-        init = {k: v[0] for k, v in forward_images(self.initial, x, self.device, self.precision,
-                                                   self.channels_last).items()}
+        return self.predict_batch([image], camera_height_m)[0]
+
+    def predict_batch(self, images: Sequence[np.ndarray],
+                      camera_height_m: float | Sequence[float] = DEFAULT_CAMERA_HEIGHT_M) -> list[LayoutPrediction]:
+        """Predict uint8 RGB panoramas ``(H, 2H, 3)`` (any sizes) in one batch.
+
+        The refinement stage runs only on the panoramas whose policy merges a column
+        (all of them with ``always_refine``); ``camera_height_m`` is one value or one per image.
+        """
+        n = len(images)
+        heights = [float(camera_height_m)] * n if np.isscalar(camera_height_m) else [float(h) for h in camera_height_m]
+        if len(heights) != n:
+            raise ValueError(f"{len(heights)} camera heights for {n} images")
+        for h in heights:
+            if not h > 0:
+                raise ValueError(f"camera height must be positive, got {h}")
+        if n == 0:
+            return []
+        x = torch.from_numpy(np.stack([np.ascontiguousarray(self.prepare(im).transpose(2, 0, 1)) for im in images]))
+        init = self._forward(self.initial, x)  # (B, 3, H, W) uint8 in
+        ref: dict[int, dict[str, np.ndarray]] = {}
+        merged = [np.zeros(self.width, bool) for _ in range(n)]
+        if self.refine is not None:
+            # the merge decision depends on the initial stage alone: a panorama none of whose
+            # columns would take the refinement skips its forward pass (the result is identical)
+            merged = [self.policy.merge_mask(o["floor"], o["sigma"], h) for o, h in zip(init, heights, strict=True)]
+            need = [i for i in range(n) if merged[i].any() or self.always_refine]
+            if need:
+                ref = dict(zip(need, self._forward(self.refine, x[need]), strict=True))
+        return [self._assemble(init[i], ref.get(i), heights[i]) for i in range(n)]
+
+    def _assemble(self, init: dict[str, np.ndarray], ref: dict[str, np.ndarray] | None,
+                  camera_height_m: float) -> LayoutPrediction:
+        """One panorama's layout from its per-column stage outputs ``{key: (W,)}``."""
         stages = ["initial"]
         floor, ceil, depth_head = init["floor"], init["ceil"], init["depth"]
         merged = np.zeros(self.width, bool)
         if self.refine is not None:
-            # the merge decision depends on the initial stage alone: when no column would
-            # take the refinement, its forward pass is skipped (the result is identical)
-            merged = self.policy.merge_mask(init["floor"], init["sigma"], camera_height_m)
-            if merged.any() or self.always_refine:
-                ref = {k: v[0] for k, v in forward_images(self.refine, x, self.device, self.precision,
-                                                          self.channels_last).items()}
+            if ref is not None:
                 floor, merged = self.policy.apply(init["floor"], ref["floor"], init["sigma"], camera_height_m)
                 ceil = np.where(merged, ref["ceil"], init["ceil"])
                 depth_head = np.where(merged, ref["depth"], init["depth"])
@@ -275,27 +332,154 @@ def _gt_for(gt: Path | None, image: Path, n_images: int) -> Path | None:
     return gt
 
 
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def collect_images(inputs: Sequence[str | Path]) -> list[Path]:
+    """Image files from files and folders (a folder gives its images, sorted by name, not recursive).
+
+    A path that does not exist is kept, so that it is reported as a failed image.
+    """
+    out: list[Path] = []
+    for p in map(Path, inputs):
+        if p.is_dir():
+            out += sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
+        else:
+            out.append(p)
+    return out
+
+
+@dataclass
+class LoadedImage:
+    """A panorama decoded and resized in the background: ``image`` ``(W/2, W, 3)`` uint8
+    RGB at the model width, ``original_width`` of the file, or ``error`` (then no image)."""
+
+    index: int
+    path: Path
+    image: np.ndarray | None
+    original_width: int = 0
+    error: str | None = None
+
+
+def load_image(path: Path, index: int, width: int) -> LoadedImage:
+    """Read and resize one panorama; a bad file gives ``error`` instead of raising."""
+    try:
+        img = read_panorama(path)
+        return LoadedImage(index, path, resize_panorama(img, width), img.shape[1])
+    except (ValueError, OSError, cv2.error) as exc:
+        return LoadedImage(index, path, None, error=str(exc))
+
+
+class _ImageFiles(torch.utils.data.Dataset):
+    def __init__(self, paths: Sequence[Path], width: int) -> None:
+        self.paths, self.width = list(paths), width
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, i: int) -> LoadedImage:
+        cv2.setNumThreads(1)
+        return load_image(self.paths[i], i, self.width)
+
+
+def _first(batch: list[LoadedImage]) -> LoadedImage:
+    return batch[0]
+
+
+def iter_images(paths: Sequence[Path], width: int, workers: int = 2, loader: str = "thread",
+                prefetch: int = 8) -> Iterator[LoadedImage]:
+    """Decoded, resized panoramas in input order while the caller computes.
+
+    ``loader="thread"``: a pool of ``workers`` threads (OpenCV releases the GIL while it
+    decodes and resizes), at most ``prefetch`` images ahead. ``"process"``: a torch
+    ``DataLoader`` with ``workers`` processes. ``workers=0`` reads in the calling thread.
+    """
+    if workers <= 0 or len(paths) <= 1:
+        for i, p in enumerate(paths):
+            yield load_image(p, i, width)
+        return
+    if loader == "process":
+        yield from torch.utils.data.DataLoader(_ImageFiles(paths, width), batch_size=1, num_workers=workers,
+                                               collate_fn=_first, prefetch_factor=max(1, prefetch // workers))
+        return
+    if loader != "thread":
+        raise ValueError(f"loader must be 'thread' or 'process', got {loader!r}")
+    with ThreadPoolExecutor(workers, thread_name_prefix="u2rle-decode") as pool:
+        pending: deque[Future] = deque()
+        for i, p in enumerate(paths):
+            pending.append(pool.submit(load_image, p, i, width))
+            if len(pending) > prefetch:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+
+def _batches(items: Iterator[LoadedImage], size: int) -> Iterator[list[LoadedImage]]:
+    batch: list[LoadedImage] = []
+    for item in items:
+        batch.append(item)
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def write_outputs(out: Path, loaded: LoadedImage, pred: LayoutPrediction, camera_height_m: float,
+                  label: Path | None = None, overlays: bool = True) -> None:
+    """``NAME.json`` and (with ``overlays``) ``NAME_overlay.png`` and ``NAME_topdown.png``."""
+    name = loaded.path.stem
+    (out / f"{name}.json").write_text(json.dumps({"image": str(loaded.path), **pred.to_json()}, indent=1))
+    if not overlays:
+        return
+    cv2.imwrite(str(out / f"{name}_overlay.png"), cv2.cvtColor(draw_overlay(loaded.image, pred), cv2.COLOR_RGB2BGR))
+    # a label's pixel coordinates refer to the original image's width
+    gt_poly = read_gt_polygon(label, loaded.original_width, camera_height_m) if label else None
+    draw_topdown(pred, out / f"{name}_topdown.png", gt_poly, title=name)
+
+
 def predict_files(predictor: Predictor, images: Sequence[str | Path], out_dir: str | Path,
-                  camera_height_m: float = DEFAULT_CAMERA_HEIGHT_M, gt: str | Path | None = None) -> dict[str, str]:
-    """Run on image files; returns ``{image: "ok" | error message}``; never stops on a bad image."""
+                  camera_height_m: float = DEFAULT_CAMERA_HEIGHT_M, gt: str | Path | None = None, *,
+                  batch_size: int | None = None, workers: int = 2, loader: str = "thread", overlays: bool = True,
+                  progress: bool = True) -> dict[str, str]:
+    """Run on image files and folders; returns ``{image: "ok" | error message}``; never stops on a bad image.
+
+    Images are decoded and resized by :func:`iter_images` while the model runs, grouped in
+    batches of ``batch_size`` (default :attr:`Predictor.default_batch_size`). ``progress``
+    shows a bar over the images (tqdm; ``TQDM_DISABLE=1`` turns it off).
+    """
+    if not camera_height_m > 0:
+        raise ValueError(f"camera height must be positive, got {camera_height_m}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    paths = collect_images(images)
     gt_path = Path(gt) if gt is not None else None
+    size = max(1, int(batch_size or predictor.default_batch_size))
     status: dict[str, str] = {}
-    for image_path in map(Path, images):
-        try:
-            image = read_panorama(image_path)
-            pred = predictor.predict_image(image, camera_height_m)
-            name = image_path.stem
-            (out / f"{name}.json").write_text(json.dumps({"image": str(image_path), **pred.to_json()}, indent=1))
-            cv2.imwrite(str(out / f"{name}_overlay.png"), cv2.cvtColor(draw_overlay(image, pred), cv2.COLOR_RGB2BGR))
-            label = _gt_for(gt_path, image_path, len(images))
-            # a label's pixel coordinates refer to the original image's width
-            gt_poly = read_gt_polygon(label, image.shape[1], camera_height_m) if label else None
-            draw_topdown(pred, out / f"{name}_topdown.png", gt_poly, title=name)
-            status[str(image_path)] = "ok"
-            log.info("%s: area %.2f m², %d/%d columns merged", image_path, pred.area_m2, int(pred.merged.sum()),
-                     pred.width)
-        except (ValueError, OSError) as exc:
-            status[str(image_path)] = str(exc)
-    return status
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(paths), unit="pano", desc="u2rle predict", **({} if progress else {"disable": True}))
+    try:
+        for batch in _batches(iter_images(paths, predictor.width, workers, loader, prefetch=2 * size), size):
+            good = [b for b in batch if b.error is None]
+            for b in batch:
+                if b.error is not None:
+                    status[str(b.path)] = b.error
+            try:
+                preds = predictor.predict_batch([b.image for b in good], camera_height_m)
+            except (ValueError, OSError) as exc:
+                for b in good:
+                    status[str(b.path)] = str(exc)
+                preds = []
+            for b, pred in zip(good, preds, strict=False):
+                try:
+                    write_outputs(out, b, pred, camera_height_m, _gt_for(gt_path, b.path, len(paths)), overlays)
+                    status[str(b.path)] = "ok"
+                    log.info("%s: area %.2f m², %d/%d columns merged", b.path, pred.area_m2, int(pred.merged.sum()),
+                             pred.width)
+                except (ValueError, OSError) as exc:
+                    status[str(b.path)] = str(exc)
+            bar.update(len(batch))
+    finally:
+        bar.close()
+    return {str(p): status[str(p)] for p in paths if str(p) in status}

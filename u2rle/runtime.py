@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["resolve_device", "autocast_context", "seed_everything", "code_revision", "PRECISIONS"]
+__all__ = ["resolve_device", "autocast_context", "seed_everything", "code_revision", "PRECISIONS", "bf16_support",
+           "resolve_precision"]
 
 PRECISIONS = ("fp32", "bf16", "fp16")
 
@@ -25,6 +26,45 @@ def resolve_device(name: str = "auto") -> torch.device:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {name!r} requested but CUDA is not available")
     return dev
+
+
+def cpu_flags() -> set[str]:
+    """The CPU feature flags of ``/proc/cpuinfo`` (empty where there is none)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def bf16_support(device: torch.device) -> str | None:
+    """Why ``device`` runs bf16 natively (a short reason), or ``None`` where it would be emulated.
+
+    CUDA: compute capability 8.0 or newer (Ampere, Hopper...) and torch's own check. CPU:
+    the ``amx_bf16`` or ``avx512_bf16`` instruction flags (oneDNN then runs bf16 convolutions
+    and matrix products in hardware; without them bf16 is slower than fp32).
+    """
+    if device.type == "cuda":
+        major, minor = torch.cuda.get_device_capability(device)
+        if major >= 8 and torch.cuda.is_bf16_supported():
+            return f"CUDA compute capability {major}.{minor}"
+        return None
+    if device.type == "cpu":
+        flags = cpu_flags() & {"amx_bf16", "avx512_bf16"}
+        if flags and torch.backends.mkldnn.is_available():
+            return "CPU flags " + ", ".join(sorted(flags))
+    return None
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``"auto"``: ``bf16`` where :func:`bf16_support` finds hardware bf16, else ``fp32``."""
+    if precision == "auto":
+        return "bf16" if bf16_support(device) else "fp32"
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be auto or one of {PRECISIONS}, got {precision!r}")
+    return precision
 
 
 def autocast_context(device: torch.device, precision: str):
