@@ -55,6 +55,8 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--num-samples", type=int, help="override search.num_samples")
     p.add_argument("--num-cpus", type=int, help="CPUs for a local Ray instance")
     p.add_argument("--no-test", action="store_true", help="skip the best trial's test-split evaluation")
+    p.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                   help="Ray Tune's own progress tables and the trials' logs (default: a compact table)")
     p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("ablate", help="the paper's ablations over seeds, with report.md",
@@ -116,7 +118,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         space = Path(json.loads(saved.read_text())["space_path"])
     res = run_sweep(space, tracking_uri=args.tracking_uri, storage=args.storage, experiment=args.experiment,
                     name=args.name, address=args.address, resume=args.resume, overrides=args.overrides,
-                    num_samples=args.num_samples, num_cpus=args.num_cpus, evaluate_test=not args.no_test)
+                    num_samples=args.num_samples, num_cpus=args.num_cpus, evaluate_test=not args.no_test,
+                    verbose=getattr(args, "verbose", 0))
     print(f"sweep {res.name}: {res.n_trials} trials ({res.n_errored} failed), "
           f"{res.stage_trainings} stage trainings, {res.wall_s:.0f} s")
     print(f"best trial: {res.best_trial_id}, policy {res.best_policy}")

@@ -15,14 +15,15 @@ once, and merge thresholds in the space are scored on cached predictions.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import shutil
 import socket
-import tempfile
 import time
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,10 @@ RAY_BOOKKEEPING = {"time_this_iter_s", "time_total_s", "timestamp", "training_it
                    "date", "trial_id", "experiment_tag", "should_checkpoint", "config"}
 
 
+# How often the driver saves the experiment state (trial statuses, searcher) to the storage:
+# a killed driver resumes from the last save without re-running the trials finished before
+# it. Tune's default is 300 s (auto: max(10 s, 19 x the save time)); a save costs ~20-60 ms
+# here, so every 5 s keeps resume close to the kill at < 1 % of the driver's time.
 STATE_SYNC_PERIOD_S = 5
 
 
@@ -68,18 +73,20 @@ class SweepResult:
 # The Tune side (runs in trial processes)
 # --------------------------------------------------------------------------------------
 def _report_to_tune(metrics: dict[str, Any], checkpoint_dir: Path | None) -> None:
-    """The single place u2rle reports to Ray Tune (its reporting API has moved before)."""
+    """The single place u2rle reports to Ray Tune (its reporting API has moved before).
+
+    No Tune checkpoint is attached: a trial's state lives in the stage cache (a restarted
+    trial takes its finished stages from there and resumes a killed one), and with
+    ``CheckpointConfig(num_to_keep=1)`` every reported checkpoint forced a blocking
+    experiment-state sync on the driver (Ray's repeated "experiment state snapshotting"
+    warnings, and ~0.1-0.3 s each).
+    """
     import ray
     from ray import tune
 
     out = {k: v for k, v in metrics.items()}
     out["u2rle_node_id"] = ray.get_runtime_context().get_node_id()
-    with tempfile.TemporaryDirectory(prefix="u2rle-ckpt-") as tmp:
-        # a small checkpoint: where the trial's state lives (the stage cache holds the weights)
-        state = {"checkpoint_dir": str(checkpoint_dir) if checkpoint_dir else None, "time": time.time(),
-                 "objective": metrics.get("objective")}
-        Path(tmp, "trial_state.json").write_text(json.dumps(state))
-        tune.report(out, checkpoint=tune.Checkpoint.from_directory(tmp))
+    tune.report(out)
 
 
 def resolve_trial_config(base: dict[str, Any], params: dict[str, Any]):
@@ -99,18 +106,47 @@ def tune_trial(params: dict[str, Any], base: dict[str, Any]) -> None:
     """Tune function trainable: sampled ``params`` (dotted keys) + the sweep's fixed ``base``."""
     from ray import tune
 
+    entered = time.time()
     if base.get("log_level"):
         logging.basicConfig(level=base["log_level"])
     cfg = resolve_trial_config(base, params)
     trial_id = tune.get_context().get_trial_id()
     workdir = Path(base["sweep_dir"]) / "trials" / trial_id
+    restarted = (workdir / "params.json").is_file()
     workdir.mkdir(parents=True, exist_ok=True)
     (workdir / "params.json").write_text(json.dumps(params, indent=2, default=str))
-    if tune.get_checkpoint() is not None:
+    if restarted:
         log.info("trial %s restarts; finished stages come from the cache, a killed one resumes", trial_id)
+    t_import = time.perf_counter()
     from pipelines.trial import run_trial
 
-    run_trial(cfg, workdir, cache_root=Path(base["sweep_dir"]) / "cache", report=_report_to_tune)
+    timing = _trial_process_timing(entered, time.perf_counter() - t_import)
+    try:
+        run_trial(cfg, workdir, cache_root=Path(base["sweep_dir"]) / "cache", report=_report_to_tune)
+    finally:
+        timing["run_trial_end"] = time.time()
+        (workdir / "timing.json").write_text(json.dumps(timing, indent=1))
+
+
+_TRIALS_IN_THIS_PROCESS = 0
+
+
+def _trial_process_timing(entered: float, import_s: float) -> dict[str, Any]:
+    """When this trial process started, when the trial function was entered, how long the
+    trial modules took to import, and how many trials this (reused) actor ran before."""
+    global _TRIALS_IN_THIS_PROCESS
+    _TRIALS_IN_THIS_PROCESS += 1
+    try:
+        ticks = os.sysconf("SC_CLK_TCK")
+        start_ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        boot = next(float(ln.split()[1]) for ln in Path("/proc/stat").read_text().splitlines()
+                    if ln.startswith("btime"))
+        proc_start: float | None = boot + start_ticks / ticks
+    except (OSError, ValueError, IndexError, StopIteration):
+        proc_start = None
+    return {"pid": os.getpid(), "process_start": proc_start, "function_entered": entered,
+            "trial_import_s": import_s, "trial_in_process": _TRIALS_IN_THIS_PROCESS,
+            "run_trial_start": time.time()}
 
 
 # --------------------------------------------------------------------------------------
@@ -155,12 +191,14 @@ class MlflowDriverCallback(Callback):
                                             reuse_tags={"u2rle.trial_id": trial.trial_id,
                                                         "mlflow.parentRunId": self.parent_id})
             self._runs[trial.trial_id] = run_id
+            sampled = {f"sampled.{k}": v for k, v in params.items()}
             try:
                 cfg = resolve_trial_config(self.base, dict(trial.config))
-                self.tracker.log_params(run_id, flatten_params(cfg.resolved()))
+                # one round trip for the resolved config and the sampled values
+                self.tracker.log_params(run_id, {**flatten_params(cfg.resolved()), **sampled})
             except Exception as exc:  # noqa: BLE001 - a bad config fails the trial, not the logging
                 self.tracker.set_tags(run_id, {"u2rle.config_error": str(exc)})
-            self.tracker.log_params(run_id, {f"sampled.{k}": v for k, v in params.items()})
+                self.tracker.log_params(run_id, sampled)
         return run_id
 
     def on_trial_start(self, iteration, trials, trial, **info):
@@ -310,18 +348,70 @@ def _scheduler(space: SearchSpace):
                          reduction_factor=sch.reduction_factor, max_t=sch.max_t or 10_000)
 
 
-def _init_ray(address: str | None, num_cpus: int | None) -> bool:
-    """Connect to (or start) Ray; returns True when this call started a local instance."""
+def _init_ray(address: str | None, num_cpus: int | None, verbose: int = 1) -> bool:
+    """Connect to (or start) Ray; returns True when this call started a local instance.
+
+    The trial processes' own logs reach the driver's console only when ``verbose``; they
+    are always in Ray's session logs (``/tmp/ray/session_latest/logs``).
+    """
     import ray
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if ray.is_initialized():
         return False
+    quiet = {} if verbose else {"logging_level": logging.WARNING}
     if address:
-        ray.init(address=address, log_to_driver=True)
+        ray.init(address=address, log_to_driver=bool(verbose), **quiet)
         return False
-    ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=True)
+    ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=bool(verbose), **quiet)
     return True
+
+
+# --------------------------------------------------------------------------------------
+# Console and experiment-state settings
+# --------------------------------------------------------------------------------------
+def _sync_settings() -> dict[str, Any]:
+    """Experiment-state saving for :class:`ray.tune.RunConfig` (see ``STATE_SYNC_PERIOD_S``)."""
+    from ray import tune
+
+    os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", str(STATE_SYNC_PERIOD_S))
+    return {"sync_config": tune.SyncConfig(sync_period=STATE_SYNC_PERIOD_S),
+            "checkpoint_config": tune.CheckpointConfig(num_to_keep=1)}
+
+
+def _console(verbose: int, mode: str) -> tuple[int, list]:
+    """Tune's verbosity and the console callbacks: u2rle's compact table by default, Ray's
+    own tables and the trials' logs with ``verbose``. Library INFO lines (Optuna's study,
+    MLflow's schema creation) are shown only with ``verbose``."""
+    if verbose:
+        return 1, []
+    import mlflow  # noqa: F401 - configures its loggers on import: quieten them after that
+    import optuna
+
+    from pipelines.progress import ConsoleTable
+
+    for name in ("mlflow", "alembic"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    return 0, [ConsoleTable(metric="objective", mode=mode)]
+
+
+@contextlib.contextmanager
+def _tune_output(verbose: int) -> Iterator[None]:
+    """Without ``verbose``, Tune's legacy output path, which prints nothing at verbosity 0
+    (its newer engine prints an experiment banner even when silent)."""
+    if verbose:
+        yield
+        return
+    old = os.environ.get("RAY_AIR_NEW_OUTPUT")
+    os.environ["RAY_AIR_NEW_OUTPUT"] = "0"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("RAY_AIR_NEW_OUTPUT", None)
+        else:
+            os.environ["RAY_AIR_NEW_OUTPUT"] = old
 
 
 def run_sweep(
@@ -340,8 +430,13 @@ def run_sweep(
     extra_tags: dict[str, str] | None = None,
     param_space: dict[str, Any] | None = None,
     variants: dict[str, dict[str, Any]] | None = None,
+    verbose: int = 0,
 ) -> SweepResult:
-    """Run (or resume) a sweep; see the module docstring and ``u2rle sweep --help``."""
+    """Run (or resume) a sweep; see the module docstring and ``u2rle sweep --help``.
+
+    ``verbose=0`` prints a compact table of trial events (:mod:`pipelines.progress`);
+    ``verbose>=1`` prints Ray Tune's own progress tables and the trial processes' logs.
+    """
     import ray
     from ray import tune
 
@@ -363,11 +458,12 @@ def run_sweep(
         space_path = saved["space_path"]
         space = load_space(space_path)
     space.trial_config({}, overrides)  # fail before starting anything if the overrides are bad
-    os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "2")  # save the experiment often: resumable
+    tune_verbose, console = _console(verbose, space.search.mode)
+    sync = _sync_settings()
 
     if is_remote_uri(tracking_uri):
         check_tracking_server(tracking_uri)
-    started_ray = _init_ray(address, num_cpus)
+    started_ray = _init_ray(address, num_cpus, verbose)
     try:
         if address:
             problems = check_cluster_reach(storage, tracking_uri)
@@ -405,16 +501,17 @@ def run_sweep(
                 param_space=param_space,
                 tune_config=tune.TuneConfig(metric="objective", mode=space.search.mode,
                                             num_samples=num_samples or space.search.num_samples,
-                                            search_alg=search_alg, scheduler=_scheduler(space)),
+                                            search_alg=search_alg, scheduler=_scheduler(space),
+                                            # one trial process per slot, reused by the next trial:
+                                            # no new Python + torch + u2rle imports per trial
+                                            reuse_actors=True),
                 run_config=tune.RunConfig(
-                    name=name, storage_path=str(storage), callbacks=[callback],
+                    name=name, storage_path=str(storage), callbacks=[callback, *console],
                     failure_config=tune.FailureConfig(max_failures=space.failure.max_failures),
-                    checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
-                    # experiment state reaches the storage every few seconds (Tune's default
-                    # is 300 s): a killed driver resumes without re-running finished trials
-                    sync_config=tune.SyncConfig(sync_period=STATE_SYNC_PERIOD_S), verbose=1),
+                    verbose=tune_verbose, **sync),
             )
-        grid = tuner.fit()
+        with _tune_output(verbose):
+            grid = tuner.fit()
 
         best_trial_id, best_metrics, best_policy = None, {}, None
         candidates = []
