@@ -18,6 +18,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import yaml
 from common import emit, record
@@ -31,6 +32,62 @@ TINY = {
 }
 
 
+def _profiled(tmp: str) -> tuple[dict, Any]:
+    """Wrap the driver's MLflow calls, Ray start/stop and the Tune run in timers."""
+    import ray
+
+    import pipelines.sweep as sweep
+    from pipelines.progress import Timings
+    from pipelines.tracking import Tracker
+
+    timings = Timings()
+    saved: dict = {}
+
+    def wrap(owner, attr: str, label: str) -> None:
+        fn = getattr(owner, attr)
+        saved[(owner, attr)] = fn
+
+        def timed_call(*a, **k):
+            with timings(label):
+                return fn(*a, **k)
+
+        setattr(owner, attr, timed_call)
+
+    for attr in ("__init__", "start_run", "end_run", "log_params", "log_metrics", "set_tags", "log_artifacts"):
+        wrap(Tracker, attr, f"driver: mlflow {attr.strip('_')}")
+    wrap(sweep, "_init_ray", "driver: ray.init")
+    wrap(ray, "shutdown", "driver: ray.shutdown")
+    from ray.tune import Tuner
+
+    wrap(Tuner, "fit", "driver: Tuner.fit (trials + scheduling + state syncs)")
+    return saved, timings
+
+
+def _trial_profile(trial_dirs: list[Path]) -> dict[str, Any]:
+    """From each trial's timing.json: actor start and imports before the trial function,
+    the trial's own time, the gaps between consecutive trials (one at a time)."""
+    rows = []
+    for d in trial_dirs:
+        f = d / "timing.json"
+        if f.is_file():
+            t = json.loads(f.read_text())
+            t["own_s"] = json.loads((d / "result.json").read_text())["metrics"]["time/trial_s"]
+            rows.append(t)
+    rows.sort(key=lambda t: t["function_entered"])
+    prof: dict[str, Any] = {"trials": len(rows), "new_processes": sum(1 for t in rows if t["trial_in_process"] == 1)}
+    starts = [t["function_entered"] - t["process_start"] for t in rows
+              if t.get("process_start") and t["trial_in_process"] == 1]
+    prof["process_start_to_trial_function_s"] = starts
+    prof["trial_module_import_s"] = [round(t["trial_import_s"], 3) for t in rows]
+    # time between one trial's run_trial end and the next trial's function entry (driver
+    # bookkeeping, MLflow callbacks, state syncs, actor start or reuse)
+    prof["gap_between_trials_s"] = [round(b["function_entered"] - a["run_trial_end"], 3)
+                                    for a, b in zip(rows, rows[1:], strict=False)]
+    prof["outside_own_time_in_trial_function_s"] = [
+        round(t["run_trial_end"] - t["function_entered"] - t["own_s"], 3) for t in rows]
+    return prof
+
+
 def case_overhead(args) -> list[dict]:
     from pipelines.sweep import run_sweep
 
@@ -42,18 +99,24 @@ def case_overhead(args) -> list[dict]:
             "space": {"merge.u_threshold": {"grid": [round(0.05 * (i + 1), 3) for i in range(args.trials)]}},
             "search": {"searcher": "grid", "num_samples": 1, "max_concurrent": 1},
             "resources": {"cpu": 1}}))
-        t0 = time.perf_counter()
-        res = run_sweep(space, tracking_uri=f"sqlite:///{tmp}/mlflow.db", storage=Path(tmp) / "sweeps",
-                        num_cpus=2, evaluate_test=False)
-        wall = time.perf_counter() - t0
-        own = []
-        for f in (Path(tmp) / "sweeps" / res.name / "trials").glob("*/result.json"):
-            own.append(json.loads(f.read_text())["metrics"]["time/trial_s"])
+        saved, timings = _profiled(tmp)
+        try:
+            t0 = time.perf_counter()
+            res = run_sweep(space, tracking_uri=f"sqlite:///{tmp}/mlflow.db", storage=Path(tmp) / "sweeps",
+                            num_cpus=2, evaluate_test=False)
+            wall = time.perf_counter() - t0
+        finally:
+            for (owner, attr), fn in saved.items():
+                setattr(owner, attr, fn)
+        trial_dirs = sorted((Path(tmp) / "sweeps" / res.name / "trials").iterdir())
+        own = [json.loads((d / "result.json").read_text())["metrics"]["time/trial_s"] for d in trial_dirs
+               if (d / "result.json").is_file()]
+        profile = {"driver": timings.as_dict(), **_trial_profile(trial_dirs)}
     k = len(own)
     cfg = {"trials": k, "concurrency": 1, "tracking": "sqlite (driver-side MLflow)", "searcher": "grid",
            "includes": "ray.init/shutdown, Tune scheduling, trial processes, MLflow parent+child runs, artifacts",
            "sweep_wall_s": wall, "trials_own_s": sum(own)}
-    return [record("sweep_overhead_s_per_trial", (wall - sum(own)) / k, "s", cfg),
+    return [record("sweep_overhead_s_per_trial", (wall - sum(own)) / k, "s", cfg, profile=profile),
             record("sweep_wall_s", wall, "s", cfg)]
 
 

@@ -3,6 +3,8 @@
     python benchmarks/run_all.py                 # everything (about 15-20 minutes on 2 cores)
     python benchmarks/run_all.py --quick         # fewer repeats, 256x512 model cases only
     python benchmarks/run_all.py --only two_stage,render
+    python benchmarks/run_all.py --only predict_folder --horizonnet /path/to/HorizonNet \
+        --hn-python /path/to/hn-venv/bin/python     # u2rle predict vs HorizonNet's inference
 
 ``results.json`` is a list of records ``{"name", "value", "unit", "config", "env", ...}``;
 run it on a quiet machine (these are wall-clock medians). Cases that start Ray run in a
@@ -39,8 +41,9 @@ def _netns_prefix() -> list[str]:
     return ["ip", "netns", "exec", name]
 
 
-def cases(quick: bool) -> list[tuple[str, list[str], bool]]:
-    """(label, argv, needs_ray)."""
+def cases(quick: bool, horizonnet: str | None = None, hn_python: str | None = None
+          ) -> list[tuple[str, list[str], bool]]:
+    """(label, argv, needs_ray); the HorizonNet comparison only with a HorizonNet checkout."""
     r = ["--repeats", "2" if quick else "3"]
     out = []
     widths = (512,) if quick else (512, 1024)
@@ -59,7 +62,13 @@ def cases(quick: bool) -> list[tuple[str, list[str], bool]]:
         ("merge", ["bench_merge.py", "--repeats", "3" if quick else "5"], False),
         ("sweep_overhead", ["bench_sweep.py", "overhead", "--trials", "4"], True),
         ("cache_saving", ["bench_sweep.py", "cache_saving", "--seeds", "0,1"], True),
+        # the GPU recipe: measured on CUDA, "not measured" records elsewhere
+        ("gpu_check", ["gpu_check.py"], False),
     ]
+    if horizonnet:
+        out.append(("predict_folder", ["bench_predict.py", "--horizonnet", horizonnet,
+                                       *(["--hn-python", hn_python] if hn_python else []),
+                                       "--rounds", "1" if quick else "3"], False))
     return out
 
 
@@ -69,8 +78,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", help="comma-separated case labels (prefix match)")
     ap.add_argument("--out", type=Path, default=HERE / "results.json")
     ap.add_argument("--merge-into", action="store_true", help="update the records of --out instead of replacing it")
+    ap.add_argument("--horizonnet", default=os.environ.get("HORIZONNET_PATH"),
+                    help="a checkout of sunset1995/HorizonNet (adds the predict_folder case)")
+    ap.add_argument("--hn-python", default=os.environ.get("HORIZONNET_PYTHON"),
+                    help="a Python with torch + torchvision for HorizonNet")
     args = ap.parse_args(argv)
-    selected = cases(args.quick)
+    selected = cases(args.quick, args.horizonnet, args.hn_python)
     if args.only:
         wanted = args.only.split(",")
         selected = [c for c in selected if any(c[0].startswith(w) for w in wanted)]
@@ -98,7 +111,9 @@ def main(argv: list[str] | None = None) -> int:
         for rec in recs:
             rec.setdefault("case", label)
         records += recs
-        print(f"[{label}] {dt:.0f}s: " + ", ".join(f"{r['name']}={r['value']:.4g} {r['unit']}" for r in recs))
+        print(f"[{label}] {dt:.0f}s: " + ", ".join(
+            f"{r['name']}={'not measured' if r['value'] is None else format(r['value'], '.4g')} {r['unit']}"
+            for r in recs))
     if args.merge_into and args.out.is_file():
         old = [r for r in json.loads(args.out.read_text()) if r["name"] not in {x["name"] for x in records}]
         records = old + records

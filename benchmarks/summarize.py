@@ -33,6 +33,18 @@ HEADLINES = [
     ("sweep_overhead_s_per_trial", "sweep overhead per trial (Ray Tune + MLflow, trials' own work removed)",
      "{:.1f} s"),
     ("ablation_stage_cache_saving", "stage trainings saved by the stage cache on the ablation grid", "{:.0%}"),
+    ("predict_folder_panos_per_s", "`u2rle predict` over 23 real 2048×1024 panoramas, both stages + merge + JSON, "
+     "ResNet-50 + CPHC, bf16 auto", "{:.2f} /s"),
+    ("horizonnet_folder_panos_per_s", "HorizonNet's inference.py on the same panoramas, same run (ResNet-50 + LSTM, "
+     "fp32, with its post-processing)", "{:.2f} /s"),
+    ("horizonnet_folder_panos_per_s/network_only", "HorizonNet, network pass only, same run", "{:.2f} /s"),
+    ("predict_vs_horizonnet_ratio", "`u2rle predict` / HorizonNet inference.py panoramas per second (target ≥ 2)",
+     "{:.2f}×"),
+    ("gpu_train_samples_per_s", "GPU: training samples/s, paper recipe (ResNet-50 + CPHC, 512×1024, batch 40, bf16, "
+     "channels-last; target ≥ 300)", "{:.0f} /s"),
+    ("gpu_loader_samples_per_s", "GPU: data loader samples/s (configured workers)", "{:.0f} /s"),
+    ("gpu_peak_memory_gb", "GPU: peak memory in training", "{:.1f} GB"),
+    ("gpu_two_stage_infer_panos_per_s", "GPU: two-stage inference panoramas/s (target ≥ 200)", "{:.0f} /s"),
 ]
 
 
@@ -42,7 +54,12 @@ def table(path: Path) -> str:
     lines = [f"| measure ({env['cpu']}, {env['cores']} cores, torch {env['torch']}) | value |", "|---|---:|"]
     for name, label, fmt in HEADLINES:
         if name in recs:
-            lines.append(f"| {label} | {fmt.format(recs[name]['value'])} |")
+            value = recs[name]["value"]
+            device = recs[name].get("config", {}).get("device")
+            text = "not measured" if value is None else fmt.format(value)
+            if value is not None and device and name.startswith("gpu_"):
+                text += f" ({device})"
+            lines.append(f"| {label} | {text} |")
     return "\n".join(lines)
 
 

@@ -24,6 +24,7 @@ import socket
 import time
 import uuid
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -370,6 +371,16 @@ def _init_ray(address: str | None, num_cpus: int | None, verbose: int = 1) -> bo
 # --------------------------------------------------------------------------------------
 # Console and experiment-state settings
 # --------------------------------------------------------------------------------------
+def _open_tracker_in_background(tracking_uri: str, experiment: str) -> Future:
+    """Open the MLflow tracker (import, schema creation of a new sqlite store, the
+    experiment) in a thread while Ray starts: the two took ~2-4 s each one after the other."""
+    pool = ThreadPoolExecutor(1, thread_name_prefix="u2rle-mlflow-open")
+    try:
+        return pool.submit(Tracker, tracking_uri, experiment)
+    finally:
+        pool.shutdown(wait=False)
+
+
 def _sync_settings() -> dict[str, Any]:
     """Experiment-state saving for :class:`ray.tune.RunConfig` (see ``STATE_SYNC_PERIOD_S``)."""
     from ray import tune
@@ -385,12 +396,12 @@ def _console(verbose: int, mode: str) -> tuple[int, list]:
     MLflow's schema creation) are shown only with ``verbose``."""
     if verbose:
         return 1, []
-    import mlflow  # noqa: F401 - configures its loggers on import: quieten them after that
     import optuna
 
     from pipelines.progress import ConsoleTable
 
-    for name in ("mlflow", "alembic"):
+    os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")  # read when mlflow is first imported
+    for name in ("mlflow", "alembic"):  # where it already was
         logging.getLogger(name).setLevel(logging.WARNING)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     return 0, [ConsoleTable(metric="objective", mode=mode)]
@@ -463,13 +474,14 @@ def run_sweep(
 
     if is_remote_uri(tracking_uri):
         check_tracking_server(tracking_uri)
+    tracker_ready = _open_tracker_in_background(tracking_uri, experiment)
     started_ray = _init_ray(address, num_cpus, verbose)
     try:
         if address:
             problems = check_cluster_reach(storage, tracking_uri)
             if problems:
                 raise ClusterUnreachable("the cluster cannot run this sweep:\n  - " + "\n  - ".join(problems))
-        tracker = Tracker(tracking_uri, experiment)
+        tracker = tracker_ready.result()
         parent_tags = {"u2rle.role": role, "u2rle.sweep": name, "u2rle.space": str(space_path)}
         parent_id = tracker.start_run(name, parent_tags, reuse_tags={"u2rle.sweep": name, "u2rle.role": role})
         tracker.log_params(parent_id, {"space_file": str(space_path), "overrides": " ".join(overrides),
@@ -485,6 +497,7 @@ def run_sweep(
         trainable = tune.with_resources(tune.with_parameters(tune_trial, base=base),
                                         {"cpu": space.resources.cpu, "gpu": space.resources.gpu})
         callback = MlflowDriverCallback(tracking_uri, experiment, parent_id, base, extra_tags)
+        callback._tracker = tracker  # the open client (not pickled with the experiment state)
         if resume:
             # the stored run config (and its pickled callback) come back with the experiment
             tuner = tune.Tuner.restore(str(sweep_dir), trainable=trainable, resume_unfinished=True,
