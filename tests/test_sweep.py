@@ -226,6 +226,17 @@ def test_summary_json_written(tmp_path):
                "--storage", str(tmp_path / "sweeps"), "--num-samples", "2", "--set", "shared.optim.epochs=1",
                "--set", "shared.data=synthetic:n=6,seed=0,val_size=3,test_size=3")
     assert out.returncode == 0, out.stderr[-3000:]
+    # a compact console: u2rle's table (a row per trial event) and the summary; no Ray
+    # tables, no trial logs, no repeated experiment-state warnings
+    from pipelines.progress import HEADER
+
+    lines = out.stdout.splitlines()
+    assert HEADER in lines and "snapshotting" not in out.stdout + out.stderr
+    rows = [ln for ln in lines[lines.index(HEADER) + 1:] if ln.split()[1:2] and ln.split()[1] in
+            ("RUNNING", "TERMINATED", "ERROR", "STOPPED")]
+    assert sum(r.split()[1] == "TERMINATED" for r in rows) == 2
+    assert len(lines) <= len(rows) + 6 and len(out.stderr.splitlines()) <= 5, out.stdout + out.stderr
+    assert "Trial status" not in out.stdout and "(tune_trial pid=" not in out.stdout + out.stderr
     (summary,) = list((tmp_path / "sweeps").glob("*/summary.json"))
     data = json.loads(summary.read_text())
     assert data["n_trials"] == 2 and data["n_errored"] == 0 and data["best_policy"]
