@@ -43,6 +43,7 @@ def environment() -> dict[str, Any]:
         "cores": os.cpu_count(),
         "python": platform.python_version(),
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "loadavg_1m": round(os.getloadavg()[0], 2),  # others' work on a shared machine
     }
 
 
