@@ -34,10 +34,10 @@ HEADLINES = [
      "{:.1f} s"),
     ("ablation_stage_cache_saving", "stage trainings saved by the stage cache on the ablation grid", "{:.0%}"),
     ("predict_folder_panos_per_s", "`u2rle predict` over 23 real 2048×1024 panoramas, both stages + merge + JSON, "
-     "ResNet-50 + CPHC, bf16 auto", "{:.2f} /s"),
+     "ResNet-50 + CPHC, bf16 auto", "{:.3g} /s"),
     ("horizonnet_folder_panos_per_s", "HorizonNet's inference.py on the same panoramas, same run (ResNet-50 + LSTM, "
-     "fp32, with its post-processing)", "{:.2f} /s"),
-    ("horizonnet_folder_panos_per_s/network_only", "HorizonNet, network pass only, same run", "{:.2f} /s"),
+     "fp32, with its post-processing)", "{:.3g} /s"),
+    ("horizonnet_folder_panos_per_s/network_only", "HorizonNet, network pass only, same run", "{:.3g} /s"),
     ("predict_vs_horizonnet_ratio", "`u2rle predict` / HorizonNet inference.py panoramas per second (target ≥ 2)",
      "{:.2f}×"),
     ("gpu_train_samples_per_s", "GPU: training samples/s, paper recipe (ResNet-50 + CPHC, 512×1024, batch 40, bf16, "
