@@ -392,7 +392,12 @@ def iter_images(paths: Sequence[Path], width: int, workers: int = 2, loader: str
 
     ``loader="thread"``: a pool of ``workers`` threads (OpenCV releases the GIL while it
     decodes and resizes), at most ``prefetch`` images ahead. ``"process"``: a torch
-    ``DataLoader`` with ``workers`` processes. ``workers=0`` reads in the calling thread.
+    ``DataLoader`` with ``workers`` spawned processes (not forked: a process forked after
+    OpenCV started its thread pool hangs in its first resize). ``workers=0`` reads in the
+    calling thread; a script using processes needs the ``if __name__ == "__main__":`` guard.
+    Decoding the 23 ZInD sample panoramas with 2 workers took 0.58-0.79 s in threads and
+    0.62-0.72 s in (forked) processes here, and spawning the processes costs seconds more
+    (they import torch): threads are the default.
     """
     if workers <= 0 or len(paths) <= 1:
         for i, p in enumerate(paths):
@@ -400,7 +405,8 @@ def iter_images(paths: Sequence[Path], width: int, workers: int = 2, loader: str
         return
     if loader == "process":
         yield from torch.utils.data.DataLoader(_ImageFiles(paths, width), batch_size=1, num_workers=workers,
-                                               collate_fn=_first, prefetch_factor=max(1, prefetch // workers))
+                                               collate_fn=_first, prefetch_factor=max(1, prefetch // workers),
+                                               multiprocessing_context="spawn")
         return
     if loader != "thread":
         raise ValueError(f"loader must be 'thread' or 'process', got {loader!r}")
