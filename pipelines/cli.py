@@ -75,6 +75,8 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-register", action="store_true",
                    help="do not register the best trial as an MLflow model (alias champion)")
     _add_model_name(p)
+    p.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                   help="Ray Tune's own progress tables and the trials' logs (default: a compact table)")
     p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("ablate", help="the paper's ablations over seeds, with report.md",
@@ -163,7 +165,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                         name=args.name, address=args.address, resume=args.resume, overrides=args.overrides,
                         num_samples=args.num_samples, num_cpus=args.num_cpus, evaluate_test=not args.no_test,
                         stage_cache=args.stage_cache, trial_fn=args.trial_fn,
-                        register_model=not args.no_register, model_name=args.model_name)
+                        register_model=not args.no_register, model_name=args.model_name,
+                        verbose=getattr(args, "verbose", 0))
     except SweepInterrupted as exc:
         print(f"u2rle sweep: {exc}", file=sys.stderr, flush=True)
         return exc.exit_code
