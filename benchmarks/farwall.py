@@ -40,7 +40,7 @@ from u2rle.data import open_spec  # noqa: E402
 from u2rle.evaluate import cached_predictions  # noqa: E402
 from u2rle.inference import evaluate_model  # noqa: E402
 from u2rle.merge import MergePolicy, search_policy  # noqa: E402
-from u2rle.metrics import N_DEPTH_BINS, depth_bin_labels, evaluate_predictions  # noqa: E402
+from u2rle.metrics import N_DEPTH_BINS, depth_bin_labels, evaluate_predictions, floor_depth_m  # noqa: E402
 from u2rle.tables import paper_table  # noqa: E402
 from u2rle.train import TrainConfig, model_from_checkpoint, train  # noqa: E402
 
@@ -206,6 +206,25 @@ def train_set_error(refine_ckpt: Path, n: int = 60) -> dict[str, Any]:
     return out
 
 
+def signed_bias(refine_ckpt: Path) -> dict[str, Any]:
+    """Mean signed floor-depth error ``d_pred - d_gt`` (m) per GT bin, both stages, both test sets.
+
+    Read from the prediction cache (no forward pass when :func:`evaluate_run` ran). Positive:
+    the stage puts the wall too far.
+    """
+    out: dict[str, Any] = {}
+    for set_name, spec in EVAL_SETS.items():
+        ps = cached_predictions(INITIAL_CKPT, refine_ckpt, spec, "test", OUT / "cache", batch_size=16, device="cpu")
+        ok = ps.valid & np.isfinite(ps.gt_depth_m)
+        lab = depth_bin_labels(ps.gt_depth_m)
+        out[set_name] = {}
+        for stage, lat in (("initial", ps.init_floor_lat), ("refine", ps.ref_floor_lat)):
+            err = floor_depth_m(lat, ps.camera_height_m) - ps.gt_depth_m
+            out[set_name][stage] = [float(err[ok & (lab == k)].mean()) if np.any(ok & (lab == k)) else math.nan
+                                    for k in range(1, N_DEPTH_BINS + 1)]
+    return out
+
+
 def run_variant(name: str) -> dict[str, Any]:
     result_path = OUT / "results" / f"{name}.json"
     if result_path.is_file():
@@ -222,7 +241,7 @@ def run_variant(name: str) -> dict[str, Any]:
         "name": name, "what": what, "overrides": overrides, "config": to_dict(cfg), "train_s": train_s,
         "best": hist["best"], "history": hist["epochs"],
         "curve": json.loads(curve_path.read_text()) if curve_path.is_file() else [],
-        "test": evaluate_run(ckpt), "train_set": train_set_error(ckpt),
+        "test": evaluate_run(ckpt), "train_set": train_set_error(ckpt), "bias": signed_bias(ckpt),
         "command": f"OMP_NUM_THREADS=1 python benchmarks/farwall.py --only {name}",
     }
     result_path.parent.mkdir(parents=True, exist_ok=True)
@@ -319,6 +338,14 @@ def report(results: dict[str, dict[str, Any]], dist: dict[str, Any] | None) -> s
                 lines.append(f"| {c['epoch']} | " + " | ".join(f"{c[f'depth_err_{k}m']:.3f}" for k in FAR_BINS)
                              + f" | {c['far_depth_err']:.3f} | {own.get(c['epoch'], math.nan):.3f} |")
             lines.append("")
+        if res.get("bias"):
+            lines += ["Mean signed depth error (m, prediction - ground truth; > 0: wall put too far) by bin:", "",
+                      "| test set, stage | " + " | ".join(str(k) for k in range(1, N_DEPTH_BINS + 1)) + " |",
+                      "|---|" + "---:|" * N_DEPTH_BINS]
+            for set_name, by_stage in res["bias"].items():
+                for stage, v in by_stage.items():
+                    lines.append(f"| {set_name}, {stage} | " + " | ".join(f"{x:+.3f}" for x in v) + " |")
+            lines.append("")
         ts = res.get("train_set")
         if ts:
             lines += ["Training rooms (first 60, no augmentation), the train side of the gap:", "",
@@ -352,6 +379,9 @@ def write_report(path: Path) -> None:
         p = OUT / "results" / f"{name}.json"
         if p.is_file():
             results[name] = json.loads(p.read_text())
+            if "bias" not in results[name]:  # added after the first runs: from the prediction cache
+                results[name]["bias"] = signed_bias(OUT / "refine" / name / "best.pt")
+                p.write_text(json.dumps(results[name], indent=1))
     dpath = OUT / "results" / "_distribution.json"
     dist = json.loads(dpath.read_text()) if dpath.is_file() else None
     text = report(results, dist)
