@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from u2rle import geometry
-from u2rle.data import textures
+from u2rle.data import appearance, textures
 from u2rle.data.sample import check_width
 
 __all__ = [
@@ -51,6 +51,7 @@ __all__ = [
     "Box",
     "Style",
     "Room",
+    "RealLook",
     "random_style",
     "FURNITURE_PALETTE",
     "render_room",
@@ -147,6 +148,28 @@ class Style:
     nadir_lat_deg: float = -84.0
 
 
+@dataclass(frozen=True)
+class RealLook:
+    """Which real textures of an appearance bank (:mod:`u2rle.data.appearance`) a room wears.
+
+    ``bank`` is the bank file. ``walls`` has one ``(index, start)`` per polygon edge:
+    bank wall ``index`` (``-1``: procedural) laid along the edge with its first texel's
+    left edge at ``start`` metres along the edge (texture column
+    ``(s - start) * WALL_PX_PER_M - 0.5`` at edge position ``s``, mirrored past its
+    ends) and stretched vertically from the source's ceiling height to this room's.
+    ``floor`` / ``ceiling``: bank plane textures (``-1``: procedural), mirror-tiled.
+    ``features``: per wall feature, a bank door (doors, glass doors) or window crop
+    (``-1``: procedural). ``gain`` scales the real pixels (exposure variation).
+    """
+
+    bank: str
+    walls: tuple[tuple[int, float], ...] = ()
+    floor: int = -1
+    ceiling: int = -1
+    features: tuple[int, ...] = ()
+    gain: float = 1.0
+
+
 @dataclass(frozen=True, eq=False)
 class Room:
     """A renderable room. ``polygon`` is CCW, cleaned, camera at the origin (metres).
@@ -164,6 +187,7 @@ class Room:
     style: Style = field(default_factory=Style)
     tex_frame: np.ndarray = field(default_factory=lambda: np.eye(2))
     seed: int = 0
+    real: RealLook | None = None
 
     def scaled(self, kx: float, kz: float) -> Room:
         """The room stretched by ``kz`` along world x and ``kx`` along world y.
@@ -493,6 +517,72 @@ def _perimeter(poly: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     return lengths, offsets, float(lengths.sum())
 
 
+def _mirror(tc: np.ndarray, n: int) -> np.ndarray:
+    """Continuous texel coordinates folded into ``[-0.5, n - 0.5]`` by mirror repetition."""
+    m = np.mod(tc + 0.5, 2 * n)
+    return np.where(m < n, m, 2 * n - m) - 0.5
+
+
+def _flat_field(img: np.ndarray) -> np.ndarray:
+    """A plane texture with its slow light gradient divided out (so mirror tiling shows no pattern)."""
+    f = img.astype(np.float32)
+    low = cv2.GaussianBlur(f, (0, 0), max(2.0, img.shape[0] / 6.0))
+    out = f / np.maximum(low, 1.0) * f.reshape(-1, f.shape[2]).mean(axis=0)
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def _wall_level(k: float) -> int:
+    """The power-of-two reduction of bank walls that is not coarser than ``k`` texels per metre."""
+    level = 0
+    while appearance.WALL_PX_PER_M / 2.0 ** (level + 1) >= k * 1.2 and level < 3:
+        level += 1
+    return level
+
+
+@lru_cache(maxsize=8)
+def _real_textures(path: str, level: int = 0) -> dict[str, list]:
+    """A bank's textures as BGRA uint8 (OpenCV's fast remap path); walls at mip ``level``.
+
+    Planes, doors and windows stay at full size (they are resized per room).
+    """
+    bank = appearance.load_bank(path)
+
+    def prep(img: np.ndarray, lv: int) -> np.ndarray:
+        out = cv2.cvtColor(img, cv2.COLOR_RGB2BGRA)
+        for _ in range(lv):
+            if min(out.shape[:2]) >= 4:
+                out = cv2.resize(out, (out.shape[1] // 2, out.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        return out
+
+    return {
+        "walls": [prep(w, level) for w in bank.walls],
+        "wall_len": [w.shape[1] / appearance.WALL_PX_PER_M for w in bank.walls],
+        "doors": [prep(d, 0) for d in bank.doors],
+        "windows": [prep(d, 0) for d in bank.windows],
+        "floors": [_flat_field(prep(f, 0)) for f in bank.floors],
+        "ceilings": [_flat_field(prep(c, 0)) for c in bank.ceilings],
+    }
+
+
+def _shade_u8(img: np.ndarray, shade: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """``img * shade * gain`` for a BGRA uint8 image, ``(h, w)`` shade and a BGR gain (saturated).
+
+    Done in 8 bits (shade stored as 1/128 steps, up to 2x) for speed.
+    """
+    sh = np.clip(np.asarray(shade, np.float32) * 128.0, 0, 255)
+    g = np.append(np.asarray(gain, np.float32)[:3], 1.0)
+    planes = [cv2.convertScaleAbs(sh, alpha=float(c)) for c in g]
+    return cv2.multiply(img, cv2.merge(planes), scale=1.0 / 128.0)
+
+
+def _plane_tile(tex: np.ndarray, src_k: float, k: float) -> np.ndarray:
+    """A bank plane texture at ``k`` texels per metre, mirror-extended to a periodic tile (BGRA)."""
+    n = max(4, int(round(tex.shape[0] * k / src_k)))
+    t = cv2.resize(tex, (n, n), interpolation=cv2.INTER_AREA if n < tex.shape[0] else cv2.INTER_LINEAR)
+    top = np.concatenate([t, t[:, ::-1]], axis=1)
+    return np.ascontiguousarray(np.concatenate([top, top[::-1]], axis=0))
+
+
 def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.ndarray, float]:
     """The walls unrolled along the perimeter: ``(Hs, Ws, 4)`` BGR. uint8 core, texels per metre.
 
@@ -560,8 +650,26 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
         if last + 1 < hs:
             img[last + 1] = (img[last + 1] * 0.8).astype(np.uint8)
 
+    real = room.real
+    bank = _real_textures(real.bank, _wall_level(k)) if real is not None else None
+    if bank is not None and real.walls:  # real walls replace paint, baseboard and crown
+        gain = _bgr((real.gain,) * 3, st)
+        for ei, (idx, start) in enumerate(real.walls):
+            cols = np.flatnonzero(edge == ei) if idx >= 0 else ()
+            if not len(cols):
+                continue
+            tex = bank["walls"][idx]
+            ht, lt = tex.shape[:2]
+            kt = lt / bank["wall_len"][idx]  # texels per metre at this mip level
+            tc = _mirror((s[cols] - start) * kt - 0.5, lt)
+            tr = (1.0 - z / hc) * ht - 0.5
+            patch = cv2.remap(tex, np.broadcast_to(tc[None, :], (hs, len(cols))).astype(np.float32),
+                              np.broadcast_to(tr[:, None], (hs, len(cols))).astype(np.float32),
+                              cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            img[:, cols] = _shade_u8(patch, np.broadcast_to(corner[cols][None, :], patch.shape[:2]), gain)
+
     # doors and windows, pasted into their rectangles of the strip
-    for f in room.features:
+    for fi, f in enumerate(room.features):
         x0 = (offsets[f.edge] + f.f0 * lengths[f.edge]) * k
         x1 = (offsets[f.edge] + f.f1 * lengths[f.edge]) * k
         c0, c1 = int(round(x0)), int(round(x1))
@@ -572,7 +680,13 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
             continue
         fw, fh = c1 - c0, r1 - r0
         cols = np.arange(c0, c1) % ws
-        if f.kind == "opening":
+        crop = real.features[fi] if bank is not None and fi < len(real.features) else -1
+        if crop >= 0 and f.kind != "opening":
+            src = bank["doors" if f.kind in ("door", "glass_door") else "windows"][crop]
+            pasted = cv2.resize(src, (fw, fh), interpolation=cv2.INTER_AREA)
+            gain = np.append(_bgr((real.gain,) * 3, st), 1.0).astype(np.float32)
+            img[r0:r1, cols] = cv2.convertScaleAbs(pasted.astype(np.float32) * gain)
+        elif f.kind == "opening":
             img[r0:r1, cols] = _opening(room, f, fh, fw, k, col_f[cols], vals)
         elif f.kind == "door":
             shade_d = textures.door_image(fh, fw, f.variant, vals)
@@ -731,6 +845,24 @@ def _surface(
     w = int(np.ceil(ext[0] * k / quant)) * quant
     h = int(np.ceil(ext[1] * k / quant)) * quant
     light = _lightmap(room, qpoly, qmin, (w, h), k, for_floor=floor)
+    real = room.real
+    idx = -1 if real is None else (real.floor if floor else real.ceiling)
+    if idx >= 0:
+        src = _real_textures(real.bank)["floors" if floor else "ceilings"][idx]
+        tile = _plane_tile(src, appearance.FLOOR_PX_PER_M if floor else appearance.CEIL_PX_PER_M, k)
+        off = (int(rng.random() * tile.shape[0]), int(rng.random() * tile.shape[1]))
+        gain = np.append(_bgr((real.gain,) * 3, st), 1.0).astype(np.float32)
+        # the real texture carries its own light; keep the room's darkening near walls and furniture
+        img = _shade_u8(textures.tile_to(tile, (h, w), off), 0.35 + 0.65 * light, gain)
+        if not floor:
+            return [img], k, qmin
+        levels = [img]
+        for _ in range(2):
+            prev = levels[-1]
+            levels.append(
+                cv2.resize(prev, (prev.shape[1] // 2, prev.shape[0] // 2), interpolation=cv2.INTER_AREA)
+            )
+        return levels, k, qmin
     if floor:
         pat = textures.pattern(st.floor_kind)
         along, across = st.floor_scale

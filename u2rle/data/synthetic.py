@@ -53,6 +53,7 @@ from u2rle.data.render import (
     FURNITURE_PALETTE,
     RENDER_VERSION,
     Box,
+    RealLook,
     Room,
     WallFeature,
     random_style,
@@ -488,19 +489,58 @@ def _rotate(p: np.ndarray, ang: float) -> np.ndarray:
     return p @ np.array([[c, -s], [s, c]]).T
 
 
+@dataclass(frozen=True)
+class BankRef:
+    """What the room generator needs to know of an appearance bank (small, picklable)."""
+
+    path: str
+    key: str
+    n_walls: int
+    n_floors: int
+    n_ceilings: int
+    n_doors: int
+    n_windows: int
+    wall_lengths: tuple[float, ...]
+    ratio: float = 0.8
+
+
+def _real_look(rng: np.random.Generator, ref: BankRef, n_edges: int,
+               features: tuple[WallFeature, ...]) -> RealLook | None:
+    """Draw which real textures a room wears (``None``: a procedural room, probability ``1 - ratio``)."""
+    if rng.random() >= ref.ratio:
+        return None
+    same = rng.random() < 0.75  # most rooms have one paint on every wall
+    first = int(rng.integers(ref.n_walls))
+    walls = []
+    for _ in range(n_edges):
+        w = first if same else int(rng.integers(ref.n_walls))
+        walls.append((w, -float(rng.uniform(0.0, 2.0 * ref.wall_lengths[w]))))
+    floor = int(rng.integers(ref.n_floors)) if ref.n_floors and rng.random() < 0.9 else -1
+    ceiling = int(rng.integers(ref.n_ceilings)) if ref.n_ceilings and rng.random() < 0.8 else -1
+    feats = []
+    for f in features:
+        pool = ref.n_doors if f.kind in ("door", "glass_door") else ref.n_windows if f.kind == "window" else 0
+        feats.append(int(rng.integers(pool)) if pool and rng.random() < 0.7 else -1)
+    return RealLook(ref.path, tuple(walls), floor, ceiling, tuple(feats), float(rng.uniform(0.85, 1.15)))
+
+
 def generate_room(
     rng: np.random.Generator,
     profile: str = "default",
     furniture: bool = True,
     room_types: Sequence[str] | None = None,
+    appearance: BankRef | None = None,
 ) -> tuple[Room, dict[str, Any]]:
     """Draw one room from ``rng``: a :class:`~u2rle.data.render.Room` and its metadata.
 
     Independent child generators (``rng.spawn``) draw the geometry, the openings, the
     furniture and the appearance, so ``furniture=False`` gives the same room, empty.
+    With ``appearance``, a fifth child draws the real textures (:class:`RealLook`), so a
+    room's geometry does not depend on the bank.
     """
     prof = _profile(profile)
     geo, feat, furn, look = rng.spawn(4)
+    (real_rng,) = rng.spawn(1)
     types = list(room_types) if room_types else list(ROOM_TYPES)
     p = np.array([prof.mix[t] for t in types])
     room_type = str(geo.choice(types, p=p / p.sum()))
@@ -547,6 +587,7 @@ def generate_room(
         style=style,
         tex_frame=tex_frame,
         seed=int(look.integers(0, 2**31 - 1)),
+        real=None if appearance is None else _real_look(real_rng, appearance, len(polygon), features),
     )
     meta = {
         "source": "synthetic",
@@ -561,6 +602,7 @@ def generate_room(
         "n_windows": sum(f.kind == "window" for f in features),
         "furniture": [b.kind for b in room.boxes],
         "floor": style.floor_kind,
+        "appearance": None if room.real is None else appearance.key,
     }
     return room, meta
 
@@ -586,6 +628,7 @@ class SyntheticRender:
     key: str
     cache_dir: str | None = None
     degrade: bool = True
+    camera: str = "basic"
 
     def cache_path(self, width: int) -> Path | None:
         if self.cache_dir is None:
@@ -600,7 +643,13 @@ class SyntheticRender:
             img = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if img is not None and img.shape == (width // 2, width, 3):
                 return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-        img = render_room(self.room, width, degrade=self.degrade)
+        if self.camera == "real" and self.degrade:
+            from u2rle.data.photometric import PhotometricConfig, photometric
+
+            img = render_room(self.room, width, degrade=False)
+            img = photometric(img, np.random.default_rng([self.room.seed, width, 7]), PhotometricConfig())
+        else:
+            img = render_room(self.room, width, degrade=self.degrade)
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
@@ -626,8 +675,13 @@ class SyntheticDataset(SampleList):
         cache_dir: str | None,
         degrade: bool,
         room_types: tuple[str, ...] | None,
+        appearance: BankRef | None = None,
+        appearance_rooms: tuple[str, ...] = (),
+        camera: str = "basic",
     ) -> None:
-        super().__init__((), description=f"synthetic {profile} {split} seed={seed}")
+        extra = f" appearance={appearance.key} ratio={appearance.ratio}" if appearance else ""
+        super().__init__((), description=f"synthetic {profile} {split} seed={seed}{extra}")
+        self.appearance, self.appearance_rooms, self.camera = appearance, appearance_rooms, camera
         self.n, self.seed, self.profile, self.split = n, seed, profile, split
         self.stream = STREAMS[split]
         self.furniture, self.cache_dir, self.degrade, self.room_types = (
@@ -655,7 +709,7 @@ class SyntheticDataset(SampleList):
         hit = self._rooms.get(index)
         if hit is None:
             rng = np.random.default_rng([self.seed, self.stream, index])
-            hit = generate_room(rng, self.profile, self.furniture, self.room_types)
+            hit = generate_room(rng, self.profile, self.furniture, self.room_types, self.appearance)
             if len(self._rooms) >= ROOM_CACHE_SIZE:
                 self._rooms.pop(next(iter(self._rooms)))
             self._rooms[index] = hit
@@ -681,6 +735,10 @@ class SyntheticDataset(SampleList):
             "degrade": self.degrade,
             "room_types": list(self.room_types) if self.room_types else None,
         }
+        if self.appearance is not None:
+            params.update(appearance=self.appearance.key, appearance_ratio=self.appearance.ratio)
+        if self.camera != "basic":
+            params["camera"] = self.camera
         key = json.dumps(params, sort_keys=True)
         meta.update(split=self.split, index=i, seed=self.seed)
         return LayoutSample(
@@ -690,7 +748,7 @@ class SyntheticDataset(SampleList):
             polygon_m=room.polygon,
             occluders_m=(),
             name=self.name(i),
-            render=SyntheticRender(room, key, self.cache_dir, self.degrade),
+            render=SyntheticRender(room, key, self.cache_dir, self.degrade, self.camera),
             meta=meta,
         )
 
@@ -706,6 +764,13 @@ def open_synthetic(
     cache_dir: str | Path | None = None,
     degrade: bool = True,
     room_types: Sequence[str] | str | None = None,
+    appearance: str | None = None,
+    appearance_ratio: float = 0.8,
+    appearance_split: str = "train",
+    appearance_rooms: Sequence[str] | str | None = None,
+    appearance_cache: str | Path | None = None,
+    holdout: str | None = None,
+    camera: str = "basic",
 ) -> SyntheticDataset:
     """The synthetic dataset (lazy).
 
@@ -720,6 +785,20 @@ def open_synthetic(
             the width and the renderer version).
         degrade: apply the camera model (noise, blur, JPEG, nadir shadow).
         room_types: restrict the mix to these types (a sequence, or a string joined by ``+``).
+        appearance: a real source for an appearance bank (:mod:`u2rle.data.appearance`),
+            ``zind:PATH`` or ``horizonnet:PATH``, its own options joined by ``;``
+            (``zind:PATH;split_seed=2;selection=all``).
+        appearance_ratio: share of rooms that wear real textures (the rest procedural).
+        appearance_split: the source split the bank is cut from (``train``, default;
+            ``val``, ``test`` or ``all``).
+        appearance_rooms: only these source rooms (``+``-joined room ids, see
+            :func:`u2rle.data.appearance.room_id`).
+        appearance_cache: bank cache folder (default ``$U2RLE_APPEARANCE_CACHE`` or
+            ``~/.cache/u2rle/appearance``).
+        holdout: a data spec whose ``test`` rooms the bank must not contain: opening
+            fails with :class:`u2rle.data.appearance.AppearanceLeak` when it does.
+        camera: ``"basic"`` (the renderer's camera model) or ``"real"`` (the fuller model
+            of :mod:`u2rle.data.photometric`).
     """
     if not isinstance(n, (int, np.integer)) or n < 0:
         raise ValueError(f"n must be a non-negative integer, got {n!r}")
@@ -738,6 +817,14 @@ def open_synthetic(
     size = {"train": n, "val": val_size, "test": test_size}[split]
     if size is None:
         size = max(4, int(n) // 8)
+    if camera not in ("basic", "real"):
+        raise ValueError(f"camera must be 'basic' or 'real', got {camera!r}")
+    ref, bank_rooms = None, ()
+    if appearance is not None:
+        ref, bank_rooms = _bank_ref(appearance, appearance_ratio, appearance_split, appearance_rooms,
+                                    appearance_cache, holdout)
+    elif holdout is not None or appearance_rooms is not None:
+        raise ValueError("holdout and appearance_rooms need an appearance source (appearance=zind:PATH)")
     return SyntheticDataset(
         int(size),
         int(seed),
@@ -747,7 +834,28 @@ def open_synthetic(
         None if cache_dir is None else str(cache_dir),
         bool(degrade),
         room_types,
+        ref,
+        bank_rooms,
+        camera,
     )
+
+
+def _bank_ref(source: str, ratio: float, split: str, rooms: Sequence[str] | str | None,
+              cache_dir: str | Path | None, holdout: str | None) -> tuple[BankRef, tuple[str, ...]]:
+    from u2rle.data.appearance import WALL_PX_PER_M, check_disjoint, open_bank, parse_source
+
+    if not 0.0 <= float(ratio) <= 1.0:
+        raise ValueError(f"appearance_ratio must be in [0, 1], got {ratio!r}")
+    if split not in ("train", "val", "test", "all"):
+        raise ValueError(f"appearance_split must be train, val, test or all, got {split!r}")
+    if isinstance(rooms, str):
+        rooms = tuple(r for r in rooms.split("+") if r)
+    bank, path = open_bank(source, split, tuple(rooms) if rooms else None, cache_dir)
+    if holdout is not None:
+        check_disjoint(bank.rooms, parse_source(holdout), "test")
+    ref = BankRef(str(path), bank.key, len(bank.walls), len(bank.floors), len(bank.ceilings), len(bank.doors),
+                  len(bank.windows), tuple(w.shape[1] / WALL_PX_PER_M for w in bank.walls), float(ratio))
+    return ref, bank.rooms
 
 
 # --------------------------------------------------------------------------------------
