@@ -15,6 +15,7 @@ from u2rle.data.appearance import (
     AppearanceLeak,
     build_bank,
     check_disjoint,
+    floor_edge_contrast,
     open_bank,
     room_id,
     unwrap_wall,
@@ -142,3 +143,41 @@ def test_spec_options_and_ratio(tmp_path: Path):
         open_synthetic(n=4, appearance=SOURCE, appearance_ratio=1.5, appearance_cache=str(tmp_path))
     with pytest.raises(ValueError, match="zind:PATH or horizonnet:PATH"):
         open_synthetic(n=4, appearance="synthetic:n=3", appearance_cache=str(tmp_path))
+
+
+def test_home_clutter_hides_the_floor_line_but_never_moves_the_ground_truth():
+    home = open_synthetic(n=24, seed=3, clutter="home")
+    basic = open_synthetic(n=24, seed=3)
+    empty = open_synthetic(n=24, seed=3, furniture=False, clutter="home")
+    kinds: set[str] = set()
+    hidden = []
+    for i in range(24):
+        a, b, c = home[i], basic[i], empty[i]
+        assert np.array_equal(a.polygon_m, b.polygon_m) and np.array_equal(a.polygon_m, c.polygon_m)
+        assert a.occluders_m == () and a.camera_height_m == b.camera_height_m
+        kinds |= set(a.meta["furniture"])
+        # the label map is the layout (from geometry), whatever stands in front of it
+        labels = a.render.labels(256)
+        floor_lat, ceil_lat, _ = a.columns(256)
+        lat = geometry.row_to_lat(np.arange(128), 128)[:, None]
+        expect = np.where(lat < floor_lat[None, :], 2, np.where(lat > ceil_lat[None, :], 0, 1))
+        assert np.array_equal(labels, expect)
+        furn = a.render.labels(256, furniture=True)
+        row = np.clip(np.round(geometry.lat_to_row(floor_lat, 128)).astype(int) - 1, 0, 127)
+        hidden.append(np.mean(furn[row, np.arange(256)] == 3))
+    assert {"kitchen_run", "shelf", "rug"} & kinds and len(kinds) >= 5
+    # home clutter hides more of the floor line than the basic furniture does
+    basic_hidden = np.mean([np.mean(basic[i].render.labels(256, furniture=True)[
+        np.clip(np.round(geometry.lat_to_row(basic[i].columns(256)[0], 128)).astype(int) - 1, 0, 127),
+        np.arange(256)] == 3) for i in range(24)])
+    assert np.mean(hidden) > basic_hidden + 0.03, (np.mean(hidden), basic_hidden)
+
+
+def test_floor_edge_contrast_finds_a_drawn_line():
+    h, w = 128, 256
+    img = np.full((h, w, 3), 200, np.uint8)
+    floor_lat = np.full(w, -0.5)
+    row = geometry.lat_to_row(floor_lat, h)
+    img[int(np.round(row[0])):, : w // 2] = 60  # an edge on the left half only
+    c = floor_edge_contrast(img, floor_lat)
+    assert np.all(c[: w // 2 - 4] > 200) and np.all(c[w // 2 + 4 :] < 1)

@@ -97,6 +97,7 @@ class AugmentSection:
     stretch: str | None = None
     stretch_min: float | None = None
     stretch_max: float | None = None
+    photometric: bool = False
 
     def build(self, stage: str) -> AugmentConfig | None:
         if not self.enabled:
@@ -110,6 +111,7 @@ class AugmentSection:
             stretch=self.stretch or base.stretch,
             stretch_min=base.stretch_min if self.stretch_min is None else self.stretch_min,
             stretch_max=base.stretch_max if self.stretch_max is None else self.stretch_max,
+            photometric=self.photometric,
         )
 
 

@@ -8,6 +8,9 @@ they stay exact (no resampling of targets). Frame and angles: :mod:`u2rle.geomet
 - roll: horizontal rotation by ``s`` columns; polygon rotated counter-clockwise by
   ``2 pi s / W``.
 - luminance: gamma ``p ~ U(1, 2)``, inverted half of the time (HorizonNet); image only.
+- photometric (off by default): the camera model of :mod:`u2rle.data.photometric`
+  (exposure, white balance, seams, vignetting, blur, noise, JPEG), with the milder ranges
+  for real images (:data:`u2rle.data.photometric.REAL_IMAGES`); image only.
 - pano stretch: the room scaled by ``kx`` along the front/back axis (through the image
   centre, world ``y``) and ``kz`` along the left/right axis (world ``x``); camera height
   and ceiling fixed. The initial stage stretches both ways (``k ~ U(1, 2)``, inverted
@@ -130,6 +133,7 @@ class AugmentConfig:
     stretch: str = "both"
     stretch_min: float = 1.0
     stretch_max: float = 2.0
+    photometric: bool = False
 
     def __post_init__(self) -> None:
         if self.stretch not in ("both", "outward", "none"):
@@ -192,4 +196,9 @@ def augment(
         g = 1.0 / gamma if gamma_invert else gamma
         image = gamma_image(image, g)
         params["gamma"] = g
+    if cfg.photometric:  # drawn last, so the other draws do not depend on this switch
+        from u2rle.data.photometric import REAL_IMAGES, photometric
+
+        image = photometric(np.ascontiguousarray(image), rng, REAL_IMAGES)
+        params["photometric"] = True
     return image, polys[0], tuple(polys[1:]), params

@@ -85,7 +85,8 @@ class WallFeature:
 
     ``f0 < f1`` are fractions along the edge (so they survive scaling), ``z0 < z1`` heights
     above the floor in metres. ``kind``: ``"door"``, ``"window"``, ``"glass_door"`` or
-    ``"opening"`` (a doorway into a dimmer room; the layout still closes across it).
+    ``"opening"`` (a doorway into a dimmer room; the layout still closes across it) or
+    ``"picture"`` (a framed picture hanging on the wall).
     """
 
     kind: str
@@ -146,6 +147,8 @@ class Style:
     jpeg: int = 90  # JPEG quality, 0 = none
     nadir: bool = True
     nadir_lat_deg: float = -84.0
+    fans: int = 0  # the first ``fans`` ceiling lights are fans
+    fan_blades: int = 4
 
 
 @dataclass(frozen=True)
@@ -681,7 +684,9 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
         fw, fh = c1 - c0, r1 - r0
         cols = np.arange(c0, c1) % ws
         crop = real.features[fi] if bank is not None and fi < len(real.features) else -1
-        if crop >= 0 and f.kind != "opening":
+        if f.kind == "picture":
+            img[r0:r1, cols] = _picture(fh, fw, k, vals, st)
+        elif crop >= 0 and f.kind != "opening":
             src = bank["doors" if f.kind in ("door", "glass_door") else "windows"][crop]
             pasted = cv2.resize(src, (fw, fh), interpolation=cv2.INTER_AREA)
             gain = np.append(_bgr((real.gain,) * 3, st), 1.0).astype(np.float32)
@@ -718,6 +723,21 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
                     np.full((sill, 1), 1.05) * col_f[cols][None, :], _bgr(st.frame_rgb, st)
                 )
     return img, k
+
+
+def _picture(fh: int, fw: int, k: float, vals: np.ndarray, st: Style) -> np.ndarray:
+    """A framed picture: a frame, a mat and a blurred colourful image, ``(fh, fw, 4)`` BGRA uint8."""
+    rng = np.random.default_rng((vals * 1e6).astype(np.int64))
+    base = rng.uniform(0.15, 0.85, 3)
+    n = [textures.fft_noise(rng, (32, 32), beta=2.0) for _ in range(3)]
+    art = np.stack([np.clip(base[c] + 0.18 * n[c], 0, 1) for c in range(3)], -1).astype(np.float32)
+    art = cv2.resize(art, (fw, fh), interpolation=cv2.INTER_LINEAR)
+    frame = max(1, int(round(0.03 * k)))
+    fr = np.array([0.1, 0.08, 0.06]) if vals[3] < 0.6 else np.array([0.8, 0.7, 0.45])
+    art[:frame] = art[-frame:] = art[:, :frame] = art[:, -frame:] = fr
+    bgr = art[..., ::-1] * np.asarray(st.white_balance[::-1], np.float32) * st.exposure
+    out = _to_u8(bgr)
+    return cv2.cvtColor(out, cv2.COLOR_BGR2BGRA)
 
 
 def _opening(
@@ -885,10 +905,16 @@ def _surface(
     img = _colour_u8(light * grey, _bgr(st.ceiling_rgb, st))
     # lamps: bright discs with a darker rim
     rim = tuple(float(v) for v in np.clip(_bgr(st.ceiling_rgb, st) * 0.8 * 255, 0, 255))
-    for p in room.lights @ room.tex_frame.T:
+    for j, p in enumerate(room.lights @ room.tex_frame.T):
         c = (p - qmin) * k - 0.5
         centre = (int(round(c[0] * 16)), int(round(c[1] * 16)))
         rad = max(16, int(round(st.lamp_radius * k * 16)))
+        if j < st.fans:  # a ceiling fan: dark blades round the lamp
+            blade = 0.55 * k * 16
+            for b in range(st.fan_blades):
+                ang = 2 * np.pi * b / st.fan_blades + j
+                tip = (int(centre[0] + blade * np.cos(ang)), int(centre[1] + blade * np.sin(ang)))
+                cv2.line(img, centre, tip, (60, 70, 80), max(1, int(0.1 * k)), cv2.LINE_AA, shift=4)
         cv2.circle(img, centre, rad + max(16, int(0.015 * k * 16)), rim, -1, cv2.LINE_AA, shift=4)
         cv2.circle(img, centre, rad, (250, 253, 255), -1, cv2.LINE_AA, shift=4)
     return [img], k, qmin
@@ -914,11 +940,12 @@ def _box_strip(
     lam = 0.62 + 0.3 * np.clip(normal @ light, -0.3, 1)
     z = box.height - (np.arange(hb) + 0.5) / k
     row_f = 1.0 - 0.35 * np.exp(-z / 0.05) + 0.12 * (z > box.height - 1.5 / k)
-    grain = "grain" if box.kind in ("cabinet", "wardrobe", "stand") else "carpet"
+    wooden = ("cabinet", "wardrobe", "stand", "kitchen_run", "island", "shelf", "table")
+    grain = "grain" if box.kind in wooden else "carpet"
     tex = cv2.resize(_resized(grain, 128, 64), (wb, hb), interpolation=cv2.INTER_LINEAR)
-    tex = 1.0 + (0.1 if box.kind in ("cabinet", "wardrobe", "stand") else 0.25) * (tex - tex.mean())
+    tex = 1.0 + (0.1 if box.kind in wooden else 0.25) * (tex - tex.mean())
     grey = (row_f[:, None] * lam[edge][None, :]).astype(np.float32) * tex
-    if box.kind in ("cabinet", "wardrobe", "stand"):
+    if box.kind in ("cabinet", "wardrobe", "stand", "kitchen_run", "island"):
         # door / drawer gaps every ~0.45 m along each face, a plinth line
         n_doors = np.maximum(1, np.round(lengths / 0.45)).astype(int)
         frac = s / lengths[edge] * n_doors[edge]
@@ -927,6 +954,8 @@ def _box_strip(
         grey[z < 0.08] *= 0.7
         if box.variant % 2:
             grey[np.abs(z - box.height * 0.55) < 0.6 / k] *= 0.65
+    elif box.kind == "shelf":  # shelves every ~35 cm, dark gaps of books between them
+        grey *= np.where((np.abs(np.mod(z, 0.35) - 0.175) < 0.15)[:, None], 0.55 + 0.4 * tex, 1.05)
     elif box.kind in ("sofa", "bed"):
         seat = np.abs(z - box.height * (0.55 if box.kind == "sofa" else 0.75)) < 0.8 / k
         grey[seat] *= 0.75
@@ -939,6 +968,8 @@ def _box_strip(
     top_grey[:1] *= 0.9
     top_grey[-1:] *= 1.05
     top_rgb = np.asarray(box.rgb) if box.kind != "bed" else np.array([0.92, 0.9, 0.86])
+    if box.kind in ("kitchen_run", "island"):
+        top_rgb = np.array([0.82, 0.8, 0.76]) if box.variant % 2 else np.array([0.25, 0.24, 0.24])
     top = _colour_u8(top_grey, _bgr(top_rgb, st))
     return faces, top, k
 

@@ -38,7 +38,7 @@ import hashlib
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -426,7 +426,7 @@ def _furniture(
     normal = np.stack([-unit[:, 1], unit[:, 0]], 1)  # into the room (CCW)
     keep_clear = []  # door swing areas
     for f in features:
-        if f.kind != "window":
+        if f.kind not in ("window", "picture"):
             a = pts[f.edge] + unit[f.edge] * (f.f0 * lengths[f.edge] - 0.1)
             b = pts[f.edge] + unit[f.edge] * (f.f1 * lengths[f.edge] + 0.1)
             keep_clear.append(Polygon([a, b, b + normal[f.edge] * 0.8, a + normal[f.edge] * 0.8]))
@@ -466,6 +466,115 @@ def _furniture(
             )
             break
     return tuple(boxes)
+
+
+# kind: (width, depth, height) ranges (m), placement ("wall": backed against a wall, "free":
+# in the open room), relative frequency. Tables and islands are solid boxes (their legs and
+# the floor under them are not modelled).
+_HOME_KINDS = {
+    "kitchen_run": ((1.8, 4.2), (0.58, 0.66), (0.86, 0.94), "wall", 0.22),
+    "island": ((1.2, 2.4), (0.8, 1.1), (0.86, 0.94), "free", 0.06),
+    "sofa": ((1.6, 2.6), (0.8, 1.0), (0.7, 0.9), "wall", 0.14),
+    "bed": ((1.3, 2.0), (1.9, 2.2), (0.45, 0.65), "wall", 0.08),
+    "table": ((0.8, 1.8), (0.7, 1.0), (0.72, 0.78), "free", 0.1),
+    "shelf": ((0.6, 1.4), (0.28, 0.4), (1.2, 2.0), "wall", 0.14),
+    "stand": ((0.9, 1.9), (0.35, 0.5), (0.4, 0.6), "wall", 0.12),
+    "rug": ((1.4, 3.0), (1.0, 2.2), (0.01, 0.015), "free", 0.14),
+}
+CLUTTER = ("basic", "home")
+HOME_CLUTTER_MEAN = 4.0  # extra objects per room (home clutter), matched on the ZInD sample
+
+
+def _home_clutter(
+    rng: np.random.Generator, pts: np.ndarray, poly: Any, cam: np.ndarray, features: tuple[WallFeature, ...],
+    hc: float, big: bool, taken: tuple[Box, ...],
+) -> tuple[tuple[Box, ...], tuple[WallFeature, ...]]:
+    """What furnished homes add: kitchen runs and islands, sofas, beds, tables, shelves, rugs, pictures.
+
+    Returns extra boxes (clear of the camera, the door swings, the windows and ``taken``) and
+    picture features (hanging between 1.1 and 2.0 m, never over another feature).
+    """
+    e = np.roll(pts, -1, axis=0) - pts
+    lengths = np.linalg.norm(e, axis=1)
+    unit = e / lengths[:, None]
+    normal = np.stack([-unit[:, 1], unit[:, 0]], 1)
+    keep_clear = []
+    for f in features:
+        if f.kind in ("door", "glass_door", "opening"):
+            a = pts[f.edge] + unit[f.edge] * (f.f0 * lengths[f.edge] - 0.1)
+            b = pts[f.edge] + unit[f.edge] * (f.f1 * lengths[f.edge] + 0.1)
+            keep_clear.append(Polygon([a, b, b + normal[f.edge] * 0.8, a + normal[f.edge] * 0.8]))
+    inner = poly.buffer(-0.005)
+    free_region = poly.buffer(-0.5)
+    camera = Point(cam)
+    placed = [Polygon(b.footprint) for b in taken]
+    kinds = tuple(_HOME_KINDS)
+    p = np.array([v[4] for v in _HOME_KINDS.values()])
+    n = int(rng.poisson(HOME_CLUTTER_MEAN * (1.6 if big else 1.0)))
+    boxes: list[Box] = []
+    for _ in range(n):
+        kind = str(rng.choice(kinds, p=p / p.sum()))
+        (w0, w1), (d0, d1), (h0, h1), where, _ = _HOME_KINDS[kind]
+        w, d, h = rng.uniform(w0, w1), rng.uniform(d0, d1), min(rng.uniform(h0, h1), hc - 0.15)
+        rgb = FURNITURE_PALETTE[rng.integers(len(FURNITURE_PALETTE))] * rng.uniform(0.8, 1.15)
+        if kind == "rug":
+            rgb = np.clip(rng.uniform(0.2, 0.8, 3), 0, 1)
+        for _ in range(10):
+            if where == "wall":
+                cand = np.flatnonzero(lengths >= w + 0.1)
+                if not len(cand):
+                    break
+                i = int(rng.choice(cand, p=lengths[cand] / lengths[cand].sum()))
+                s0 = rng.uniform(0.05, lengths[i] - w - 0.05)
+                a = pts[i] + unit[i] * s0 + normal[i] * 0.02
+                fp = np.array([a, a + unit[i] * w, a + unit[i] * w + normal[i] * d, a + normal[i] * d])
+            else:
+                if free_region.is_empty:
+                    break
+                c = _sample_inside(rng, free_region, centred=False)
+                if c is None:
+                    continue
+                ang = float(rng.uniform(0, np.pi)) if rng.random() < 0.3 else float(np.arctan2(e[0, 1], e[0, 0]))
+                u, v = np.array([np.cos(ang), np.sin(ang)]), np.array([-np.sin(ang), np.cos(ang)])
+                fp = np.array([c - u * w / 2 - v * d / 2, c + u * w / 2 - v * d / 2, c + u * w / 2 + v * d / 2,
+                               c - u * w / 2 + v * d / 2])
+            bp = Polygon(fp)
+            clear = 0.35 if kind == "rug" else 0.7
+            if not inner.contains(bp) or bp.distance(camera) < clear:
+                continue
+            if kind != "rug" and (any(bp.intersects(q) for q in keep_clear)
+                                  or any(bp.distance(q) < 0.05 for q in placed)):
+                continue
+            if where == "wall" and kind != "rug":
+                if any(f.kind == "window" and f.edge == i and h > f.z0 - 0.05
+                       and not (s0 + w < f.f0 * lengths[i] or s0 > f.f1 * lengths[i]) for f in features):
+                    continue
+            if kind != "rug":
+                placed.append(bp)
+            boxes.append(Box(fp, float(h), kind, tuple(float(c) for c in np.clip(rgb, 0, 1)),
+                             int(rng.integers(0, 4))))
+            break
+    # pictures: on free wall stretches, above furniture height
+    pics: list[WallFeature] = []
+    busy = [[(f.f0 * lengths[f.edge] - 0.15, f.f1 * lengths[f.edge] + 0.15) for f in features if f.edge == i]
+            for i in range(len(pts))]
+    for _ in range(int(rng.poisson(1.2))):
+        w = rng.uniform(0.4, 1.2)
+        cand = np.flatnonzero(lengths >= w + 0.6)
+        if not len(cand):
+            break
+        i = int(rng.choice(cand))
+        s0 = rng.uniform(0.3, lengths[i] - w - 0.3)
+        if any(not (s0 + w < a or s0 > b) for a, b in busy[i]):
+            continue
+        z0 = rng.uniform(1.1, 1.5)
+        z1 = min(hc - 0.2, z0 + rng.uniform(0.35, 0.9))
+        if z1 - z0 < 0.25:
+            continue
+        busy[i].append((s0 - 0.1, s0 + w + 0.1))
+        pics.append(WallFeature("picture", i, s0 / lengths[i], (s0 + w) / lengths[i], z0, z1, 0))
+    # boxes stand in front of the pictures' walls only when lower than the picture
+    return tuple(boxes), tuple(pics)
 
 
 def _lamps(rng: np.random.Generator, poly: Any, big: bool) -> np.ndarray:
@@ -530,17 +639,22 @@ def generate_room(
     furniture: bool = True,
     room_types: Sequence[str] | None = None,
     appearance: BankRef | None = None,
+    clutter: str = "basic",
 ) -> tuple[Room, dict[str, Any]]:
     """Draw one room from ``rng``: a :class:`~u2rle.data.render.Room` and its metadata.
 
     Independent child generators (``rng.spawn``) draw the geometry, the openings, the
     furniture and the appearance, so ``furniture=False`` gives the same room, empty.
     With ``appearance``, a fifth child draws the real textures (:class:`RealLook`), so a
-    room's geometry does not depend on the bank.
+    room's geometry does not depend on the bank. ``clutter="home"`` adds what furnished
+    homes hold (:func:`_home_clutter`, ceiling fans, brighter windows) from a sixth child.
     """
+    if clutter not in CLUTTER:
+        raise ValueError(f"unknown clutter {clutter!r}; choose one of {', '.join(CLUTTER)}")
     prof = _profile(profile)
     geo, feat, furn, look = rng.spawn(4)
     (real_rng,) = rng.spawn(1)
+    (home_rng,) = rng.spawn(1)
     types = list(room_types) if room_types else list(ROOM_TYPES)
     p = np.array([prof.mix[t] for t in types])
     room_type = str(geo.choice(types, p=p / p.sum()))
@@ -562,6 +676,12 @@ def generate_room(
     boxes = _furniture(furn, pts, shape, cam, features, hc, room_type == "open_space")
     lamps = _lamps(furn, shape, room_type == "open_space")
     style = random_style(look)
+    if clutter == "home":
+        extra, pictures = _home_clutter(home_rng, pts, shape, cam, features, hc, room_type == "open_space", boxes)
+        boxes, features = boxes + extra, features + pictures
+        style = replace(style, window_gain=float(home_rng.uniform(1.3, 2.2)),
+                        fans=int(home_rng.random() < 0.35 and len(lamps) > 0),
+                        fan_blades=int(home_rng.choice([3, 4, 5])))
     # floor texture frame: planks along one of the room's walls (the longest), in either direction
     e = np.roll(pts, -1, axis=0) - pts
     longest = int(np.argmax(np.linalg.norm(e, axis=1)))
@@ -600,6 +720,7 @@ def generate_room(
         "n_doors": sum(f.kind in ("door", "glass_door") for f in features),
         "n_openings": sum(f.kind == "opening" for f in features),
         "n_windows": sum(f.kind == "window" for f in features),
+        "n_pictures": sum(f.kind == "picture" for f in features),
         "furniture": [b.kind for b in room.boxes],
         "floor": style.floor_kind,
         "appearance": None if room.real is None else appearance.key,
@@ -678,10 +799,12 @@ class SyntheticDataset(SampleList):
         appearance: BankRef | None = None,
         appearance_rooms: tuple[str, ...] = (),
         camera: str = "basic",
+        clutter: str = "basic",
     ) -> None:
         extra = f" appearance={appearance.key} ratio={appearance.ratio}" if appearance else ""
         super().__init__((), description=f"synthetic {profile} {split} seed={seed}{extra}")
         self.appearance, self.appearance_rooms, self.camera = appearance, appearance_rooms, camera
+        self.clutter = clutter
         self.n, self.seed, self.profile, self.split = n, seed, profile, split
         self.stream = STREAMS[split]
         self.furniture, self.cache_dir, self.degrade, self.room_types = (
@@ -709,7 +832,7 @@ class SyntheticDataset(SampleList):
         hit = self._rooms.get(index)
         if hit is None:
             rng = np.random.default_rng([self.seed, self.stream, index])
-            hit = generate_room(rng, self.profile, self.furniture, self.room_types, self.appearance)
+            hit = generate_room(rng, self.profile, self.furniture, self.room_types, self.appearance, self.clutter)
             if len(self._rooms) >= ROOM_CACHE_SIZE:
                 self._rooms.pop(next(iter(self._rooms)))
             self._rooms[index] = hit
@@ -739,6 +862,8 @@ class SyntheticDataset(SampleList):
             params.update(appearance=self.appearance.key, appearance_ratio=self.appearance.ratio)
         if self.camera != "basic":
             params["camera"] = self.camera
+        if self.clutter != "basic":
+            params["clutter"] = self.clutter
         key = json.dumps(params, sort_keys=True)
         meta.update(split=self.split, index=i, seed=self.seed)
         return LayoutSample(
@@ -771,6 +896,7 @@ def open_synthetic(
     appearance_cache: str | Path | None = None,
     holdout: str | None = None,
     camera: str = "basic",
+    clutter: str = "basic",
 ) -> SyntheticDataset:
     """The synthetic dataset (lazy).
 
@@ -799,6 +925,9 @@ def open_synthetic(
             fails with :class:`u2rle.data.appearance.AppearanceLeak` when it does.
         camera: ``"basic"`` (the renderer's camera model) or ``"real"`` (the fuller model
             of :mod:`u2rle.data.photometric`).
+        clutter: ``"basic"`` (the furniture above) or ``"home"`` (plus kitchen runs and
+            islands, sofas, beds, tables, shelves, rugs, pictures, ceiling fans and brighter
+            windows; ground truth unchanged). Needs ``furniture=True``.
     """
     if not isinstance(n, (int, np.integer)) or n < 0:
         raise ValueError(f"n must be a non-negative integer, got {n!r}")
@@ -817,6 +946,8 @@ def open_synthetic(
     size = {"train": n, "val": val_size, "test": test_size}[split]
     if size is None:
         size = max(4, int(n) // 8)
+    if clutter not in CLUTTER:
+        raise ValueError(f"unknown clutter {clutter!r}; choose one of {', '.join(CLUTTER)}")
     if camera not in ("basic", "real"):
         raise ValueError(f"camera must be 'basic' or 'real', got {camera!r}")
     ref, bank_rooms = None, ()
@@ -837,6 +968,7 @@ def open_synthetic(
         ref,
         bank_rooms,
         camera,
+        clutter,
     )
 
 
