@@ -1,12 +1,15 @@
 """Synthetic renderer throughput on ONE core.
 
     python benchmarks/bench_render.py [--width 1024] [--n 40] [--profile default] [--out bench_render.json]
+    python benchmarks/bench_render.py --appearance zind:../shared/data/zind_sample   # real textures
 
 Renders ``--n`` different synthetic rooms (``open_synthetic(seed=0)``, furniture and the
 full camera model on) after a warm-up, one thread everywhere (OpenCV, BLAS/OpenMP,
 torch), and reports the median time per panorama as panoramas per second. Prints a JSON
 record ``{"name": "synthetic_render_panos_per_s", "value": ..., "unit": "panos/s",
-"config": {...}}`` and writes it to ``--out`` when given.
+"config": {...}}`` and writes it to ``--out`` when given. With ``--appearance SOURCE``
+every room wears real textures from an appearance bank cut from SOURCE (built once, not
+timed) and has home clutter; the record is ``synthetic_render_real_appearance_panos_per_s``.
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--profile", default="default", choices=["default", "far"])
     ap.add_argument("--no-degrade", action="store_true", help="skip noise, blur and JPEG")
+    ap.add_argument("--appearance", default=None, help="appearance source, e.g. zind:PATH (bank built untimed)")
+    ap.add_argument("--appearance-cache", default=None, help="bank cache folder (default: a temporary one)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     if args.n < 20:
@@ -48,7 +53,14 @@ def main() -> None:
     from u2rle.data.render import RENDER_VERSION, render_room
     from u2rle.data.synthetic import GENERATOR_VERSION, open_synthetic
 
-    ds = open_synthetic(n=args.warmup + args.n, seed=0, profile=args.profile)
+    extra = {}
+    if args.appearance:
+        import tempfile
+
+        cache = args.appearance_cache or tempfile.mkdtemp(prefix="u2rle-bank-")
+        extra = dict(appearance=args.appearance, appearance_ratio=1.0, appearance_split="all",
+                     appearance_cache=cache, clutter="home")
+    ds = open_synthetic(n=args.warmup + args.n, seed=0, profile=args.profile, **extra)
     rooms = [ds.room(i)[0] for i in range(len(ds))]  # generation is not timed
     degrade = not args.no_degrade
     for room in rooms[: args.warmup]:
@@ -60,7 +72,7 @@ def main() -> None:
         times.append(time.perf_counter() - t0)
     t = np.array(times)
     record = {
-        "name": "synthetic_render_panos_per_s",
+        "name": "synthetic_render_real_appearance_panos_per_s" if args.appearance else "synthetic_render_panos_per_s",
         "value": round(1.0 / float(np.median(t)), 2),
         "unit": "panos/s",
         "config": {
@@ -70,6 +82,9 @@ def main() -> None:
             "warmup": args.warmup,
             "profile": args.profile,
             "degrade": degrade,
+            "appearance": args.appearance,
+            "appearance_ratio": 1.0 if args.appearance else 0.0,
+            "clutter": "home" if args.appearance else "basic",
             "threads": 1,
             "median_ms": round(float(np.median(t)) * 1e3, 2),
             "p10_ms": round(float(np.percentile(t, 10)) * 1e3, 2),

@@ -630,23 +630,27 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
     row_f = (1.0 - st.ambient_ao * np.exp(-(hc - z) / 0.14) - 0.25 * st.ambient_ao * np.exp(-z / 0.12)) * (
         1.0 + st.vertical_grad * (z / hc - 0.5)
     )
-    shade = (row_f[:, None] * col_f[None, :]).astype(np.float32)  # (Hs, Ws)
-
     tsz = max(8, int(round(textures.pattern("plaster").shape[0] * k / textures.PATTERN_PX_PER_M / 4)) * 4)
-    pl = 1.0 + st.wall_uneven * _resized("plaster", tsz, tsz)
-    grey = shade * textures.tile_to(pl, (hs, ws), tuple((rng.random(2) * tsz).astype(int)))
-    img = _colour_u8(grey, _bgr(st.wall_rgb, st))
+    plaster_off = tuple((rng.random(2) * tsz).astype(int))
+    all_real = room.real is not None and len(room.real.walls) == len(poly) and min(i for i, _ in room.real.walls) >= 0
+    if all_real:  # every wall is covered by real texture below: skip the paint
+        img = np.zeros((hs, ws, 4), np.uint8)
+    else:
+        shade = (row_f[:, None] * col_f[None, :]).astype(np.float32)  # (Hs, Ws)
+        pl = 1.0 + st.wall_uneven * _resized("plaster", tsz, tsz)
+        grey = shade * textures.tile_to(pl, (hs, ws), plaster_off)
+        img = _colour_u8(grey, _bgr(st.wall_rgb, st))
 
     # baseboard (and a crown moulding): rows near the floor / ceiling
     bb_rows = z < st.baseboard_h
-    if bb_rows.any():
+    if bb_rows.any() and not all_real:
         bb_shade = np.where(z[bb_rows] > st.baseboard_h - 1.5 / k, 1.12, 1.0)[:, None] * col_f[None, :] * 0.97
         img[bb_rows] = _colour_u8(bb_shade, _bgr(st.baseboard_rgb, st))
         top = np.flatnonzero(bb_rows)[0]
         if top > 0:
             img[top - 1] = (img[top - 1] * 0.75).astype(np.uint8)  # the shadow line over the baseboard
     cr = (hc - z) < 0.07
-    if st.crown and cr.any():
+    if st.crown and cr.any() and not all_real:
         img[cr] = _colour_u8(0.92 * np.ones((int(cr.sum()), 1)) * col_f[None, :], _bgr(st.ceiling_rgb, st))
         img[0] = (img[0] * 0.8).astype(np.uint8)  # the shadow of the crown's top against the ceiling
         last = np.flatnonzero(cr)[-1]
