@@ -181,3 +181,16 @@ def test_floor_edge_contrast_finds_a_drawn_line():
     img[int(np.round(row[0])):, : w // 2] = 60  # an edge on the left half only
     c = floor_edge_contrast(img, floor_lat)
     assert np.all(c[: w // 2 - 4] > 200) and np.all(c[w // 2 + 4 :] < 1)
+
+
+def test_real_recipes_load_and_keep_the_protocol():
+    from pipelines.space import load_space
+
+    root = Path(__file__).resolve().parents[1]
+    pre = load_space(root / "search_spaces" / "real_pretrain.yaml").trial_config()
+    ft = load_space(root / "search_spaces" / "real_finetune.yaml").trial_config()
+    data = pre.stage_config("initial").data
+    assert "appearance=zind:" in data and "holdout=zind:" in data and pre.stage_config("initial").width == 512
+    assert "appearance_split=all" not in data and "appearance_rooms" not in data  # training rooms only
+    assert ft.stage_config("refine").init_checkpoint and ft.test and ft.stage_config("initial").augment.photometric
+    assert ft.stage_config("initial").data.startswith("zind:") and "split_seed=2" in ft.stage_config("initial").data

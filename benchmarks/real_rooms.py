@@ -1,0 +1,188 @@
+"""Real rooms: synthetic pre-training with and without real appearance, then a fine-tune, on held-out ZInD rooms.
+
+    OMP_NUM_THREADS=1 python benchmarks/real_rooms.py --out runs/real_rooms [--n 400 --epochs 3 --ft-epochs 4]
+
+The protocol (docs/appearance.md):
+
+1. The ZInD sample is split by complete room (``ZIND_OPTIONS``: the split of the accuracy
+   study); the held-out rooms are its ``test`` split and are never used for training,
+   for the appearance bank, or for choosing anything.
+2. Two pre-training arms, identical except for appearance: ``procedural`` (procedural
+   textures) and ``real`` (an appearance bank cut from the sample's *training* rooms only;
+   ``holdout=`` makes opening the data fail if the bank overlapped the held-out rooms).
+   Both use home clutter and the real camera model. Each stage (initial, refinement) is
+   trained one epoch at a time (``resume``) and after each epoch the merged model (paper
+   merge policy, 0.2 m / 5 m) is scored on the held-out rooms.
+3. ``finetune``: both stages of the ``real`` arm's last epoch fine-tuned on the training
+   rooms' panos (photometric augmentation on), scored after each epoch.
+
+Resumable: rerun the same command; finished epochs and scores are read back from
+``--out``. Writes ``results.json`` and ``results.md`` (2D IoU and depth error at 1-4 m
+against samples seen, the rooms used).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from u2rle.config import from_dict  # noqa: E402
+from u2rle.data import open_spec  # noqa: E402
+from u2rle.data.appearance import check_disjoint, rooms_of  # noqa: E402
+from u2rle.evaluate import cached_predictions  # noqa: E402
+from u2rle.merge import MergePolicy  # noqa: E402
+from u2rle.metrics import evaluate_predictions  # noqa: E402
+from u2rle.train import TrainConfig, train  # noqa: E402
+
+ZIND_OPTIONS = "selection=all,require_flat_ceiling=false,val_fraction=0.15,test_fraction=0.35,split_seed=2"
+POLICY = MergePolicy(u_threshold=0.2, distance_threshold=5.0)
+
+
+def _depth_1_4(pset, policy: MergePolicy) -> float:
+    """Mean absolute depth error of the merged model over columns whose true depth is 1-4 m."""
+    from u2rle import geometry
+
+    floor, _ = policy.apply(pset.init_floor_lat, pset.ref_floor_lat, pset.init_sigma_lat, pset.camera_height_m)
+    pred = np.clip(geometry.floor_lat_to_depth(floor, pset.camera_height_m[:, None]), 1e-3, 50.0)
+    gt = pset.gt_depth_m
+    sel = pset.valid & (gt >= 1.0) & (gt < 4.0)
+    return float(np.abs(pred - gt)[sel].mean()) if sel.any() else float("nan")
+
+
+def _stage_cfg(stage: str, data: str, args: argparse.Namespace, epochs: int, lr: float, batch: int,
+               init: str | None = None, photometric: bool = False) -> TrainConfig:
+    return from_dict(TrainConfig, {
+        "stage": stage, "data": data, "width": args.width,
+        "model": {"backbone": "resnet18", "compression": "cphc", "rnn_hidden": 128, "rnn_layers": 1},
+        "optim": {"epochs": epochs, "batch_size": batch, "lr": lr}, "workers": 0, "seed": 0,
+        "augment": {"photometric": photometric}, "init_checkpoint": init, "log_every": 50,
+        "max_val_samples": args.val_size,
+    }, f"real_rooms {stage}")
+
+
+def _score(init: Path, ref: Path, zind: str, cache: Path, width: int) -> dict[str, float]:
+    pset = cached_predictions(init, ref, zind, "test", cache, width=width, batch_size=4)
+    rows = evaluate_predictions(pset, POLICY)
+    return {"iou2d": float(rows["merged"]["iou2d"]), "iou2d_initial": float(rows["initial"]["iou2d"]),
+            "iou2d_refine": float(rows["refine"]["iou2d"]), "depth_err_1_4m": _depth_1_4(pset, POLICY),
+            "depth_err_mean": float(rows["merged"]["depth_err_mean"]), "n_panos": int(len(pset.gt_depth_m))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--zind", type=Path, default=Path(os.environ.get("U2RLE_ZIND_SAMPLE",
+                                                                     ROOT.parent / "shared/data/zind_sample")))
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "real_rooms")
+    ap.add_argument("--width", type=int, default=512)
+    ap.add_argument("--n", type=int, default=400, help="synthetic training rooms per epoch")
+    ap.add_argument("--val-size", type=int, default=16)
+    ap.add_argument("--epochs", type=int, default=3, help="pre-training epochs per stage")
+    ap.add_argument("--ft-epochs", type=int, default=4, help="fine-tuning epochs per stage")
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--ratio", type=float, default=0.8, help="appearance_ratio of the real arm")
+    ap.add_argument("--arms", default="procedural,real,finetune")
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    res_path = out / "results.json"
+    results: dict[str, Any] = json.loads(res_path.read_text()) if res_path.is_file() else {}
+    results.setdefault("points", [])
+    zind = f"zind:{args.zind},{ZIND_OPTIONS}"
+    source = zind.replace(",", ";")
+    train_rooms = sorted(rooms_of(open_spec(zind, split="train")))
+    test_rooms = sorted(check_disjoint(train_rooms, zind))  # the protocol itself: raises on overlap
+    results["protocol"] = {
+        "zind": zind, "train_rooms": train_rooms, "test_rooms": test_rooms,
+        "test_panos": len(open_spec(zind, split="test")), "train_panos": len(open_spec(zind, split="train")),
+        "policy": POLICY.to_dict(), "width": args.width, "n": args.n, "backbone": "resnet18",
+    }
+    base = f"synthetic:n={args.n},seed=0,val_size={args.val_size},test_size={args.val_size},clutter=home,camera=real"
+    specs = {
+        "procedural": base,
+        "real": f"{base},appearance={source},appearance_ratio={args.ratio},appearance_cache={out / 'bank'},"
+                f"holdout={source}",
+    }
+    if "real" in specs:
+        bank_rooms = open_spec(specs["real"]).appearance_rooms
+        results["protocol"]["appearance_rooms"] = list(bank_rooms)
+        assert set(bank_rooms).isdisjoint(test_rooms)
+    done = {(p["arm"], p["epoch"]) for p in results["points"]}
+
+    def save() -> None:
+        res_path.write_text(json.dumps(results, indent=1))
+        (out / "results.md").write_text(_markdown(results))
+
+    arms = args.arms.split(",")
+    t_start = time.perf_counter()
+    for k in range(1, args.epochs + 1):  # the arms advance together: equal budgets if stopped early
+        for arm in ("procedural", "real"):
+            if arm not in arms:
+                continue
+            ck = {}
+            for stage in ("initial", "refine"):
+                cfg = _stage_cfg(stage, specs[arm], args, k, args.lr, args.batch)
+                t0 = time.perf_counter()
+                r = train(cfg, out / arm / stage, progress=False, resume=True)
+                ck[stage] = r.last_checkpoint
+                print(f"[{arm} {stage} epoch {k}] {time.perf_counter() - t0:.0f}s", flush=True)
+            if (arm, k) not in done:
+                s = _score(ck["initial"], ck["refine"], zind, out / "pred-cache", args.width)
+                results["points"].append({"arm": arm, "epoch": k, "samples_seen": 2 * k * args.n, **s})
+                save()
+                print(f"[{arm} epoch {k}] held-out {s}", flush=True)
+    if "finetune" in arms:
+        start = {st: out / "real" / st / "last.pt" for st in ("initial", "refine")}
+        if not all(p.is_file() for p in start.values()):
+            print("finetune: the real arm has not finished; skipped", flush=True)
+        else:
+            n_train = results["protocol"]["train_panos"]
+            for k in range(1, args.ft_epochs + 1):
+                ck = {}
+                for stage in ("initial", "refine"):
+                    cfg = _stage_cfg(stage, zind, args, k, 1e-4, 2, init=str(start[stage]), photometric=True)
+                    ck[stage] = train(cfg, out / "finetune" / stage, progress=False, resume=True).last_checkpoint
+                if ("finetune", k) not in done:
+                    s = _score(ck["initial"], ck["refine"], zind, out / "pred-cache", args.width)
+                    results["points"].append({"arm": "finetune", "epoch": k,
+                                              "samples_seen": 2 * args.epochs * args.n + 2 * k * n_train, **s})
+                    save()
+                    print(f"[finetune epoch {k}] held-out {s}", flush=True)
+    results["wall_s_this_run"] = time.perf_counter() - t_start
+    save()
+    return 0
+
+
+def _markdown(results: dict[str, Any]) -> str:
+    p = results["protocol"]
+    lines = [
+        "# Real rooms: held-out ZInD sample rooms", "",
+        f"Held-out rooms (never trained on, never in the bank): {', '.join(p['test_rooms'])} "
+        f"({p['test_panos']} panos). Training rooms: {', '.join(p['train_rooms'])} ({p['train_panos']} panos). "
+        f"Appearance bank rooms: {', '.join(p.get('appearance_rooms', []))}. "
+        f"{p['width'] // 2}x{p['width']}, ResNet-18 from random init, {p['n']} synthetic rooms per epoch, "
+        f"merge policy {p['policy']}.", "",
+        "| arm | epoch | samples seen (both stages) | 2D IoU merged % | 2D IoU initial % | depth err 1-4 m (m) |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for q in results["points"]:
+        lines.append(f"| {q['arm']} | {q['epoch']} | {q['samples_seen']} | {100 * q['iou2d']:.1f} | "
+                     f"{100 * q['iou2d_initial']:.1f} | {q['depth_err_1_4m']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

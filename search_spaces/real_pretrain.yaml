@@ -1,0 +1,26 @@
+description: >
+  Pre-training for real panoramas: synthetic rooms with home clutter and the real camera
+  model, 80 % of them wearing real textures cut from the TRAINING rooms of the ZInD sample
+  (by-room split split_seed=2: rooms 01, 02, 05, 07). holdout= makes opening the data fail
+  if the appearance bank ever overlapped the held-out rooms. 256x512, ResNet-18 from random
+  init. Validation and test: the synthetic val / test streams (same bank). Score on the
+  held-out ZInD rooms with benchmarks/real_rooms.py, or fine-tune with real_finetune.yaml.
+  Point the source at your own ZInD folder for real use (appearance=zind:/data/zind;...).
+trial:
+  shared:
+    data: "synthetic:n=2000,seed=0,val_size=64,test_size=64,clutter=home,camera=real,appearance=zind:../shared/data/zind_sample;selection=all;require_flat_ceiling=false;val_fraction=0.15;test_fraction=0.35;split_seed=2,appearance_ratio=0.8,holdout=zind:../shared/data/zind_sample;selection=all;require_flat_ceiling=false;val_fraction=0.15;test_fraction=0.35;split_seed=2"
+    width: 512
+    model: {backbone: resnet18, compression: cphc, rnn_hidden: 128, rnn_layers: 1}
+    optim: {epochs: 10, batch_size: 8, lr: 0.0003}
+    workers: 1
+  overlays: 2
+space:
+  merge.u_threshold: {choice: [0.2]}
+search:
+  num_samples: 1
+  searcher: random
+  seed: 0
+  max_concurrent: 1
+  points_to_evaluate: none
+resources: {cpu: 2, gpu: 0}
+failure: {max_failures: 0}
