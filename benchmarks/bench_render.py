@@ -65,12 +65,14 @@ def main() -> None:
     degrade = not args.no_degrade
     for room in rooms[: args.warmup]:
         render_room(room, args.width, degrade=degrade)
-    times = []
+    times, cpu = [], []
     for room in rooms[args.warmup :]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         render_room(room, args.width, degrade=degrade)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     t = np.array(times)
+    c = np.array(cpu)
     record = {
         "name": "synthetic_render_real_appearance_panos_per_s" if args.appearance else "synthetic_render_panos_per_s",
         "value": round(1.0 / float(np.median(t)), 2),
@@ -90,6 +92,9 @@ def main() -> None:
             "p10_ms": round(float(np.percentile(t, 10)) * 1e3, 2),
             "p90_ms": round(float(np.percentile(t, 90)) * 1e3, 2),
             "mean_ms": round(float(t.mean()) * 1e3, 2),
+            # CPU time of this process: less sensitive to other load on a shared machine
+            "median_cpu_ms": round(float(np.median(c)) * 1e3, 2),
+            "cpu_panos_per_s": round(1.0 / float(np.median(c)), 2),
             "renderer": RENDER_VERSION,
             "generator": GENERATOR_VERSION,
             "opencv": cv2.__version__,

@@ -11,7 +11,8 @@ cache. Every texture is metric, so the renderer can lay it on a room of any size
 - **floors** / **ceilings**: pixels inverse-projected onto the floor plane
   (``z = -camera_height``) or the ceiling plane (``z = ceiling - camera``), cut to the
   largest square that lies inside the visible floor, away from the walls and from the
-  camera's nadir, at :data:`FLOOR_PX_PER_M` / :data:`CEIL_PX_PER_M`;
+  camera's nadir and from anything much brighter or darker than the surface around it
+  (lamps, fans, vents: :data:`OUTLIER_LEVELS`), at :data:`FLOOR_PX_PER_M` / :data:`CEIL_PX_PER_M`;
 - **doors** / **windows**: the rectangles ZInD annotates (``layout_visible`` ``doors`` and
   ``windows``: two floor-plan end points and a ``(bottom, top)`` height pair, in camera
   heights relative to the camera), unwrapped like walls.
@@ -69,7 +70,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-BANK_VERSION = "bank-1"  # bump whenever the textures cut from a given source change
+BANK_VERSION = "bank-2"  # bump whenever the textures cut from a given source change
 WALL_PX_PER_M = 64.0
 FLOOR_PX_PER_M = 96.0
 CEIL_PX_PER_M = 48.0
@@ -81,6 +82,7 @@ NADIR_RADIUS_FRAC = 0.3  # floor within this many camera heights of the nadir is
 PLANE_WALL_MARGIN_M = 0.35
 MIN_PLANE_SIDE_M = 0.6
 MAX_PLANE_SIDE_M = 2.5
+OUTLIER_LEVELS = 28.0  # plane texels this far (8-bit grey) from the local mean are fixtures, not surface
 
 
 class AppearanceLeak(ValueError):
@@ -221,6 +223,16 @@ def plane_texture(
         ok = sub
     if not ok.any():
         return None
+    # no fixtures, vents, fans or stains: texels far from the plane's typical brightness
+    # (after dividing out its slow light gradient) are excluded with a margin
+    lon_all = geometry.xy_to_lon(np.stack([xx, yy], -1))
+    disc = _sample(img, lon_all, np.arctan2(plane_z, np.maximum(rad, 1e-6)))
+    grey = cv2.cvtColor(disc, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    wsum = cv2.GaussianBlur(ok.astype(np.float32), (0, 0), 0.4 * k)
+    low = cv2.GaussianBlur(grey * ok, (0, 0), 0.4 * k) / np.maximum(wsum, 1e-3)
+    dev = np.abs(grey - low) > OUTLIER_LEVELS
+    dev = cv2.dilate(dev.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=max(1, int(0.12 * k)))
+    ok &= ~dev.astype(bool)
     # the largest fully valid square: chessboard distance to the nearest invalid texel
     dist = cv2.distanceTransform(np.pad(ok.astype(np.uint8), 1), cv2.DIST_C, 3)[1:-1, 1:-1]
     side = int(min(2 * dist.max() - 1, MAX_PLANE_SIDE_M * k))

@@ -679,7 +679,7 @@ def generate_room(
     if clutter == "home":
         extra, pictures = _home_clutter(home_rng, pts, shape, cam, features, hc, room_type == "open_space", boxes)
         boxes, features = boxes + extra, features + pictures
-        style = replace(style, window_gain=float(home_rng.uniform(1.3, 2.2)),
+        style = replace(style, window_gain=float(home_rng.uniform(1.2, 1.8)),
                         fans=int(home_rng.random() < 0.35 and len(lamps) > 0),
                         fan_blades=int(home_rng.choice([3, 4, 5])))
     # floor texture frame: planks along one of the room's walls (the longest), in either direction
