@@ -194,3 +194,13 @@ def test_real_recipes_load_and_keep_the_protocol():
     assert "appearance_split=all" not in data and "appearance_rooms" not in data  # training rooms only
     assert ft.stage_config("refine").init_checkpoint and ft.test and ft.stage_config("initial").augment.photometric
     assert ft.stage_config("initial").data.startswith("zind:") and "split_seed=2" in ft.stage_config("initial").data
+
+
+def test_bank_from_a_horizonnet_folder(tmp_path: Path):
+    from u2rle.data.horizonnet import write_horizonnet
+
+    rooms = open_synthetic(n=2, seed=5, furniture=False)
+    write_horizonnet(list(rooms), tmp_path / "hn", 512)
+    bank, _ = open_bank(f"horizonnet:{tmp_path / 'hn'}", "all", None, tmp_path / "cache")
+    assert bank.counts()["walls"] >= 2 and bank.counts()["doors"] == 0  # the format has no openings
+    assert len(bank.rooms) == 2 and len(bank.panos) == 2
