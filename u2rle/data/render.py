@@ -673,7 +673,9 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
             patch = cv2.remap(tex, np.broadcast_to(tc[None, :], (hs, len(cols))).astype(np.float32),
                               np.broadcast_to(tr[:, None], (hs, len(cols))).astype(np.float32),
                               cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            img[:, cols] = _shade_u8(patch, np.broadcast_to(corner[cols][None, :], patch.shape[:2]), gain)
+            # per-column shade (corner darkening) and per-channel gain, in 1/128 steps
+            sh = np.clip(corner[cols][:, None] * np.append(gain, 1.0)[None, :] * 128.0, 0, 511).astype(np.uint16)
+            img[:, cols] = np.minimum((patch.astype(np.uint16) * sh[None]) >> 7, 255).astype(np.uint8)
 
     # doors and windows, pasted into their rectangles of the strip
     for fi, f in enumerate(room.features):
