@@ -92,7 +92,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--ratio", type=float, default=0.8, help="appearance_ratio of the real arm")
     ap.add_argument("--arms", default="procedural,real,finetune")
+    ap.add_argument("--report-only", action="store_true", help="rewrite results.md from results.json and stop")
     args = ap.parse_args(argv)
+    if args.report_only:
+        (args.out / "results.md").write_text(_markdown(json.loads((args.out / "results.json").read_text())))
+        return 0
     import torch
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
@@ -175,12 +179,13 @@ def _markdown(results: dict[str, Any]) -> str:
         f"Appearance bank rooms: {', '.join(p.get('appearance_rooms', []))}. "
         f"{p['width'] // 2}x{p['width']}, ResNet-18 from random init, {p['n']} synthetic rooms per epoch, "
         f"merge policy {p['policy']}.", "",
-        "| arm | epoch | samples seen (both stages) | 2D IoU merged % | 2D IoU initial % | depth err 1-4 m (m) |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| arm | epoch | samples seen (both stages) | 2D IoU merged % | 2D IoU initial % | 2D IoU refine % "
+        "| depth err 1-4 m, merged (m) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for q in results["points"]:
         lines.append(f"| {q['arm']} | {q['epoch']} | {q['samples_seen']} | {100 * q['iou2d']:.1f} | "
-                     f"{100 * q['iou2d_initial']:.1f} | {q['depth_err_1_4m']:.3f} |")
+                     f"{100 * q['iou2d_initial']:.1f} | {100 * q['iou2d_refine']:.1f} | {q['depth_err_1_4m']:.3f} |")
     return "\n".join(lines) + "\n"
 
 
