@@ -95,7 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report-only", action="store_true", help="rewrite results.md from results.json and stop")
     args = ap.parse_args(argv)
     if args.report_only:
-        (args.out / "results.md").write_text(_markdown(json.loads((args.out / "results.json").read_text())))
+        results = json.loads((args.out / "results.json").read_text())
+        (args.out / "results.md").write_text(_markdown(results))
+        _plot(results, args.out / "iou_vs_samples.png")
         return 0
     import torch
 
@@ -129,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     def save() -> None:
         res_path.write_text(json.dumps(results, indent=1))
         (out / "results.md").write_text(_markdown(results))
+        _plot(results, out / "iou_vs_samples.png")
 
     arms = args.arms.split(",")
     t_start = time.perf_counter()
@@ -168,6 +171,29 @@ def main(argv: list[str] | None = None) -> int:
     results["wall_s_this_run"] = time.perf_counter() - t_start
     save()
     return 0
+
+
+def _plot(results: dict[str, Any], path: Path) -> None:
+    """2D IoU (merged and refinement stage) on the held-out rooms against samples seen, per arm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for arm, colour in (("procedural", "tab:grey"), ("real", "tab:blue"), ("finetune", "tab:green")):
+        pts = sorted((q for q in results["points"] if q["arm"] == arm), key=lambda q: q["samples_seen"])
+        if pts:
+            x = [q["samples_seen"] for q in pts]
+            ax.plot(x, [100 * q["iou2d"] for q in pts], "o-", color=colour, label=f"{arm} (merged)")
+            ax.plot(x, [100 * q["iou2d_refine"] for q in pts], "x--", color=colour, label=f"{arm} (refinement)")
+    ax.set_xlabel("training samples seen (both stages)")
+    ax.set_ylabel("2D IoU on held-out ZInD rooms (%)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _markdown(results: dict[str, Any]) -> str:
