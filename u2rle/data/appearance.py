@@ -66,6 +66,8 @@ __all__ = [
     "default_cache_dir",
     "parse_source",
     "floor_edge_contrast",
+    "edge_absent_rate",
+    "EDGE_ABSENT_LEVELS",
 ]
 
 log = logging.getLogger(__name__)
@@ -479,6 +481,16 @@ def check_disjoint(bank_rooms: Iterable[str], test_spec: str, split: str | None 
 # --------------------------------------------------------------------------------------
 # Occlusion of the floor-wall line (the statistic the clutter is matched on)
 # --------------------------------------------------------------------------------------
+EDGE_ABSENT_LEVELS = 10.0  # contrast below this (8-bit levels) counts as no floor-line evidence
+
+
+def edge_absent_rate(samples: Iterable[LayoutSample], width: int = 1024,
+                     threshold: float = EDGE_ABSENT_LEVELS) -> float:
+    """Fraction of all columns of ``samples`` whose floor-wall line shows no edge (see below)."""
+    c = [floor_edge_contrast(s.load_image(width), s.columns(width)[0]) for s in samples]
+    return float(np.mean(np.concatenate(c) < threshold))
+
+
 def floor_edge_contrast(img: np.ndarray, floor_lat: np.ndarray, band_px: int = 4) -> np.ndarray:
     """Per-column contrast across the annotated floor-wall line, ``(W,)`` in 8-bit levels.
 
