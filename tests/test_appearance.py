@@ -204,3 +204,19 @@ def test_bank_from_a_horizonnet_folder(tmp_path: Path):
     bank, _ = open_bank(f"horizonnet:{tmp_path / 'hn'}", "all", None, tmp_path / "cache")
     assert bank.counts()["walls"] >= 2 and bank.counts()["doors"] == 0  # the format has no openings
     assert len(bank.rooms) == 2 and len(bank.panos) == 2
+
+
+def test_real_camera_and_bank_are_part_of_the_render_key(tmp_path: Path):
+    plain = open_synthetic(n=2, seed=0, cache_dir=str(tmp_path / "r"))
+    cam = open_synthetic(n=2, seed=0, camera="real", cache_dir=str(tmp_path / "r"))
+    real = open_synthetic(n=2, seed=0, appearance=SOURCE, appearance_ratio=1.0, cache_dir=str(tmp_path / "r"),
+                          appearance_cache=str(tmp_path / "bank"))
+    paths = {ds[0].render.cache_path(256) for ds in (plain, cam, real)}
+    assert len(paths) == 3  # three different pictures of one room, cached apart
+    a, b = cam[0].load_image(256), open_synthetic(n=2, seed=0, camera="real")[0].load_image(256)
+    assert np.array_equal(a, b) and not np.array_equal(a, plain[0].load_image(256))
+    assert np.array_equal(cam[0].render.labels(256), plain[0].render.labels(256))
+    with pytest.raises(ValueError, match="camera"):
+        open_synthetic(n=2, camera="fisheye")
+    with pytest.raises(ValueError, match="clutter"):
+        open_synthetic(n=2, clutter="hoarder")
