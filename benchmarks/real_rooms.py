@@ -92,6 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--ratio", type=float, default=0.8, help="appearance_ratio of the real arm")
     ap.add_argument("--arms", default="procedural,real,finetune")
+    ap.add_argument("--ft-name", default="finetune",
+                    help="name of the fine-tune arm (a second fine-tune from later weights gets its own)")
     ap.add_argument("--report-only", action="store_true", help="rewrite results.md from results.json and stop")
     args = ap.parse_args(argv)
     if args.report_only:
@@ -152,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
                 save()
                 print(f"[{arm} epoch {k}] held-out {s}", flush=True)
     if "finetune" in arms:
+        ft = args.ft_name
         start = {st: out / "real" / st / "last.pt" for st in ("initial", "refine")}
         if not all(p.is_file() for p in start.values()):
             print("finetune: the real arm has not finished; skipped", flush=True)
@@ -161,13 +164,16 @@ def main(argv: list[str] | None = None) -> int:
                 ck = {}
                 for stage in ("initial", "refine"):
                     cfg = _stage_cfg(stage, zind, args, k, 1e-4, 2, init=str(start[stage]), photometric=True)
-                    ck[stage] = train(cfg, out / "finetune" / stage, progress=False, resume=True).last_checkpoint
-                if ("finetune", k) not in done:
+                    ck[stage] = train(cfg, out / ft / stage, progress=False, resume=True).last_checkpoint
+                if (ft, k) not in done:
                     s = _score(ck["initial"], ck["refine"], zind, out / "pred-cache", args.width)
-                    results["points"].append({"arm": "finetune", "epoch": k,
-                                              "samples_seen": 2 * args.epochs * args.n + 2 * k * n_train, **s})
+                    import torch
+
+                    real_epochs = int(torch.load(start["initial"], map_location="cpu", weights_only=True)["epoch"]) + 1
+                    results["points"].append({"arm": ft, "epoch": k, "from_real_epoch": real_epochs,
+                                              "samples_seen": 2 * real_epochs * args.n + 2 * k * n_train, **s})
                     save()
-                    print(f"[finetune epoch {k}] held-out {s}", flush=True)
+                    print(f"[{ft} epoch {k}] held-out {s}", flush=True)
     results["wall_s_this_run"] = time.perf_counter() - t_start
     save()
     return 0
@@ -181,7 +187,10 @@ def _plot(results: dict[str, Any], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for arm, colour in (("procedural", "tab:grey"), ("real", "tab:blue"), ("finetune", "tab:green")):
+    arms = sorted({q["arm"] for q in results["points"]}, key=lambda a: ("procedural", "real").index(a)
+                  if a in ("procedural", "real") else 2)
+    colours = ["tab:grey", "tab:blue", "tab:green", "tab:orange", "tab:red"]
+    for arm, colour in zip(arms, colours, strict=False):
         pts = sorted((q for q in results["points"] if q["arm"] == arm), key=lambda q: q["samples_seen"])
         if pts:
             x = [q["samples_seen"] for q in pts]
@@ -210,7 +219,8 @@ def _markdown(results: dict[str, Any]) -> str:
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for q in results["points"]:
-        lines.append(f"| {q['arm']} | {q['epoch']} | {q['samples_seen']} | {100 * q['iou2d']:.1f} | "
+        arm = q["arm"] + (f" (from real epoch {q['from_real_epoch']})" if "from_real_epoch" in q else "")
+        lines.append(f"| {arm} | {q['epoch']} | {q['samples_seen']} | {100 * q['iou2d']:.1f} | "
                      f"{100 * q['iou2d_initial']:.1f} | {100 * q['iou2d_refine']:.1f} | {q['depth_err_1_4m']:.3f} |")
     return "\n".join(lines) + "\n"
 
