@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from u2rle import geometry
-from u2rle.data import textures
+from u2rle.data import appearance, textures
 from u2rle.data.sample import check_width
 
 __all__ = [
@@ -51,6 +51,7 @@ __all__ = [
     "Box",
     "Style",
     "Room",
+    "RealLook",
     "random_style",
     "FURNITURE_PALETTE",
     "render_room",
@@ -84,7 +85,8 @@ class WallFeature:
 
     ``f0 < f1`` are fractions along the edge (so they survive scaling), ``z0 < z1`` heights
     above the floor in metres. ``kind``: ``"door"``, ``"window"``, ``"glass_door"`` or
-    ``"opening"`` (a doorway into a dimmer room; the layout still closes across it).
+    ``"opening"`` (a doorway into a dimmer room; the layout still closes across it) or
+    ``"picture"`` (a framed picture hanging on the wall).
     """
 
     kind: str
@@ -145,6 +147,30 @@ class Style:
     jpeg: int = 90  # JPEG quality, 0 = none
     nadir: bool = True
     nadir_lat_deg: float = -84.0
+    fans: int = 0  # the first ``fans`` ceiling lights are fans
+    fan_blades: int = 4
+
+
+@dataclass(frozen=True)
+class RealLook:
+    """Which real textures of an appearance bank (:mod:`u2rle.data.appearance`) a room wears.
+
+    ``bank`` is the bank file. ``walls`` has one ``(index, start)`` per polygon edge:
+    bank wall ``index`` (``-1``: procedural) laid along the edge with its first texel's
+    left edge at ``start`` metres along the edge (texture column
+    ``(s - start) * WALL_PX_PER_M - 0.5`` at edge position ``s``, mirrored past its
+    ends) and stretched vertically from the source's ceiling height to this room's.
+    ``floor`` / ``ceiling``: bank plane textures (``-1``: procedural), mirror-tiled.
+    ``features``: per wall feature, a bank door (doors, glass doors) or window crop
+    (``-1``: procedural). ``gain`` scales the real pixels (exposure variation).
+    """
+
+    bank: str
+    walls: tuple[tuple[int, float], ...] = ()
+    floor: int = -1
+    ceiling: int = -1
+    features: tuple[int, ...] = ()
+    gain: float = 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -164,6 +190,7 @@ class Room:
     style: Style = field(default_factory=Style)
     tex_frame: np.ndarray = field(default_factory=lambda: np.eye(2))
     seed: int = 0
+    real: RealLook | None = None
 
     def scaled(self, kx: float, kz: float) -> Room:
         """The room stretched by ``kz`` along world x and ``kx`` along world y.
@@ -493,6 +520,72 @@ def _perimeter(poly: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     return lengths, offsets, float(lengths.sum())
 
 
+def _mirror(tc: np.ndarray, n: int) -> np.ndarray:
+    """Continuous texel coordinates folded into ``[-0.5, n - 0.5]`` by mirror repetition."""
+    m = np.mod(tc + 0.5, 2 * n)
+    return np.where(m < n, m, 2 * n - m) - 0.5
+
+
+def _flat_field(img: np.ndarray) -> np.ndarray:
+    """A plane texture with its slow light gradient divided out (so mirror tiling shows no pattern)."""
+    f = img.astype(np.float32)
+    low = cv2.GaussianBlur(f, (0, 0), max(2.0, img.shape[0] / 6.0))
+    out = f / np.maximum(low, 1.0) * f.reshape(-1, f.shape[2]).mean(axis=0)
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def _wall_level(k: float) -> int:
+    """The power-of-two reduction of bank walls that is not coarser than ``k`` texels per metre."""
+    level = 0
+    while appearance.WALL_PX_PER_M / 2.0 ** (level + 1) >= k * 1.2 and level < 3:
+        level += 1
+    return level
+
+
+@lru_cache(maxsize=8)
+def _real_textures(path: str, level: int = 0) -> dict[str, list]:
+    """A bank's textures as BGRA uint8 (OpenCV's fast remap path); walls at mip ``level``.
+
+    Planes, doors and windows stay at full size (they are resized per room).
+    """
+    bank = appearance.load_bank(path)
+
+    def prep(img: np.ndarray, lv: int) -> np.ndarray:
+        out = cv2.cvtColor(img, cv2.COLOR_RGB2BGRA)
+        for _ in range(lv):
+            if min(out.shape[:2]) >= 4:
+                out = cv2.resize(out, (out.shape[1] // 2, out.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        return out
+
+    return {
+        "walls": [prep(w, level) for w in bank.walls],
+        "wall_len": [w.shape[1] / appearance.WALL_PX_PER_M for w in bank.walls],
+        "doors": [prep(d, 0) for d in bank.doors],
+        "windows": [prep(d, 0) for d in bank.windows],
+        "floors": [_flat_field(prep(f, 0)) for f in bank.floors],
+        "ceilings": [_flat_field(prep(c, 0)) for c in bank.ceilings],
+    }
+
+
+def _shade_u8(img: np.ndarray, shade: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """``img * shade * gain`` for a BGRA uint8 image, ``(h, w)`` shade and a BGR gain (saturated).
+
+    Done in 8 bits (shade stored as 1/128 steps, up to 2x) for speed.
+    """
+    sh = np.clip(np.asarray(shade, np.float32) * 128.0, 0, 255)
+    g = np.append(np.asarray(gain, np.float32)[:3], 1.0)
+    planes = [cv2.convertScaleAbs(sh, alpha=float(c)) for c in g]
+    return cv2.multiply(img, cv2.merge(planes), scale=1.0 / 128.0)
+
+
+def _plane_tile(tex: np.ndarray, src_k: float, k: float) -> np.ndarray:
+    """A bank plane texture at ``k`` texels per metre, mirror-extended to a periodic tile (BGRA)."""
+    n = max(4, int(round(tex.shape[0] * k / src_k)))
+    t = cv2.resize(tex, (n, n), interpolation=cv2.INTER_AREA if n < tex.shape[0] else cv2.INTER_LINEAR)
+    top = np.concatenate([t, t[:, ::-1]], axis=1)
+    return np.ascontiguousarray(np.concatenate([top, top[::-1]], axis=0))
+
+
 def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.ndarray, float]:
     """The walls unrolled along the perimeter: ``(Hs, Ws, 4)`` BGR. uint8 core, texels per metre.
 
@@ -537,31 +630,55 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
     row_f = (1.0 - st.ambient_ao * np.exp(-(hc - z) / 0.14) - 0.25 * st.ambient_ao * np.exp(-z / 0.12)) * (
         1.0 + st.vertical_grad * (z / hc - 0.5)
     )
-    shade = (row_f[:, None] * col_f[None, :]).astype(np.float32)  # (Hs, Ws)
-
     tsz = max(8, int(round(textures.pattern("plaster").shape[0] * k / textures.PATTERN_PX_PER_M / 4)) * 4)
-    pl = 1.0 + st.wall_uneven * _resized("plaster", tsz, tsz)
-    grey = shade * textures.tile_to(pl, (hs, ws), tuple((rng.random(2) * tsz).astype(int)))
-    img = _colour_u8(grey, _bgr(st.wall_rgb, st))
+    plaster_off = tuple((rng.random(2) * tsz).astype(int))
+    all_real = room.real is not None and len(room.real.walls) == len(poly) and min(i for i, _ in room.real.walls) >= 0
+    if all_real:  # every wall is covered by real texture below: skip the paint
+        img = np.zeros((hs, ws, 4), np.uint8)
+    else:
+        shade = (row_f[:, None] * col_f[None, :]).astype(np.float32)  # (Hs, Ws)
+        pl = 1.0 + st.wall_uneven * _resized("plaster", tsz, tsz)
+        grey = shade * textures.tile_to(pl, (hs, ws), plaster_off)
+        img = _colour_u8(grey, _bgr(st.wall_rgb, st))
 
     # baseboard (and a crown moulding): rows near the floor / ceiling
     bb_rows = z < st.baseboard_h
-    if bb_rows.any():
+    if bb_rows.any() and not all_real:
         bb_shade = np.where(z[bb_rows] > st.baseboard_h - 1.5 / k, 1.12, 1.0)[:, None] * col_f[None, :] * 0.97
         img[bb_rows] = _colour_u8(bb_shade, _bgr(st.baseboard_rgb, st))
         top = np.flatnonzero(bb_rows)[0]
         if top > 0:
             img[top - 1] = (img[top - 1] * 0.75).astype(np.uint8)  # the shadow line over the baseboard
     cr = (hc - z) < 0.07
-    if st.crown and cr.any():
+    if st.crown and cr.any() and not all_real:
         img[cr] = _colour_u8(0.92 * np.ones((int(cr.sum()), 1)) * col_f[None, :], _bgr(st.ceiling_rgb, st))
         img[0] = (img[0] * 0.8).astype(np.uint8)  # the shadow of the crown's top against the ceiling
         last = np.flatnonzero(cr)[-1]
         if last + 1 < hs:
             img[last + 1] = (img[last + 1] * 0.8).astype(np.uint8)
 
+    real = room.real
+    bank = _real_textures(real.bank, _wall_level(k)) if real is not None else None
+    if bank is not None and real.walls:  # real walls replace paint, baseboard and crown
+        gain = _bgr((real.gain,) * 3, st)
+        for ei, (idx, start) in enumerate(real.walls):
+            cols = np.flatnonzero(edge == ei) if idx >= 0 else ()
+            if not len(cols):
+                continue
+            tex = bank["walls"][idx]
+            ht, lt = tex.shape[:2]
+            kt = lt / bank["wall_len"][idx]  # texels per metre at this mip level
+            tc = _mirror((s[cols] - start) * kt - 0.5, lt)
+            tr = (1.0 - z / hc) * ht - 0.5
+            patch = cv2.remap(tex, np.broadcast_to(tc[None, :], (hs, len(cols))).astype(np.float32),
+                              np.broadcast_to(tr[:, None], (hs, len(cols))).astype(np.float32),
+                              cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            # per-column shade (corner darkening) and per-channel gain, in 1/128 steps
+            sh = np.clip(corner[cols][:, None] * np.append(gain, 1.0)[None, :] * 128.0, 0, 511).astype(np.uint16)
+            img[:, cols] = np.minimum((patch.astype(np.uint16) * sh[None]) >> 7, 255).astype(np.uint8)
+
     # doors and windows, pasted into their rectangles of the strip
-    for f in room.features:
+    for fi, f in enumerate(room.features):
         x0 = (offsets[f.edge] + f.f0 * lengths[f.edge]) * k
         x1 = (offsets[f.edge] + f.f1 * lengths[f.edge]) * k
         c0, c1 = int(round(x0)), int(round(x1))
@@ -572,7 +689,15 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
             continue
         fw, fh = c1 - c0, r1 - r0
         cols = np.arange(c0, c1) % ws
-        if f.kind == "opening":
+        crop = real.features[fi] if bank is not None and fi < len(real.features) else -1
+        if f.kind == "picture":
+            img[r0:r1, cols] = _picture(fh, fw, k, vals, st)
+        elif crop >= 0 and f.kind != "opening":
+            src = bank["doors" if f.kind in ("door", "glass_door") else "windows"][crop]
+            pasted = cv2.resize(src, (fw, fh), interpolation=cv2.INTER_AREA)
+            gain = np.append(_bgr((real.gain,) * 3, st), 1.0).astype(np.float32)
+            img[r0:r1, cols] = cv2.convertScaleAbs(pasted.astype(np.float32) * gain)
+        elif f.kind == "opening":
             img[r0:r1, cols] = _opening(room, f, fh, fw, k, col_f[cols], vals)
         elif f.kind == "door":
             shade_d = textures.door_image(fh, fw, f.variant, vals)
@@ -604,6 +729,21 @@ def _wall_strip(room: Room, scale: float, rng: np.random.Generator) -> tuple[np.
                     np.full((sill, 1), 1.05) * col_f[cols][None, :], _bgr(st.frame_rgb, st)
                 )
     return img, k
+
+
+def _picture(fh: int, fw: int, k: float, vals: np.ndarray, st: Style) -> np.ndarray:
+    """A framed picture: a frame, a mat and a blurred colourful image, ``(fh, fw, 4)`` BGRA uint8."""
+    rng = np.random.default_rng((vals * 1e6).astype(np.int64))
+    base = rng.uniform(0.15, 0.85, 3)
+    n = [textures.fft_noise(rng, (32, 32), beta=2.0) for _ in range(3)]
+    art = np.stack([np.clip(base[c] + 0.18 * n[c], 0, 1) for c in range(3)], -1).astype(np.float32)
+    art = cv2.resize(art, (fw, fh), interpolation=cv2.INTER_LINEAR)
+    frame = max(1, int(round(0.03 * k)))
+    fr = np.array([0.1, 0.08, 0.06]) if vals[3] < 0.6 else np.array([0.8, 0.7, 0.45])
+    art[:frame] = art[-frame:] = art[:, :frame] = art[:, -frame:] = fr
+    bgr = art[..., ::-1] * np.asarray(st.white_balance[::-1], np.float32) * st.exposure
+    out = _to_u8(bgr)
+    return cv2.cvtColor(out, cv2.COLOR_BGR2BGRA)
 
 
 def _opening(
@@ -731,6 +871,24 @@ def _surface(
     w = int(np.ceil(ext[0] * k / quant)) * quant
     h = int(np.ceil(ext[1] * k / quant)) * quant
     light = _lightmap(room, qpoly, qmin, (w, h), k, for_floor=floor)
+    real = room.real
+    idx = -1 if real is None else (real.floor if floor else real.ceiling)
+    if idx >= 0:
+        src = _real_textures(real.bank)["floors" if floor else "ceilings"][idx]
+        tile = _plane_tile(src, appearance.FLOOR_PX_PER_M if floor else appearance.CEIL_PX_PER_M, k)
+        off = (int(rng.random() * tile.shape[0]), int(rng.random() * tile.shape[1]))
+        gain = np.append(_bgr((real.gain,) * 3, st), 1.0).astype(np.float32)
+        # the real texture carries its own light; keep the room's darkening near walls and furniture
+        img = _shade_u8(textures.tile_to(tile, (h, w), off), 0.35 + 0.65 * light, gain)
+        if not floor:
+            return [img], k, qmin
+        levels = [img]
+        for _ in range(2):
+            prev = levels[-1]
+            levels.append(
+                cv2.resize(prev, (prev.shape[1] // 2, prev.shape[0] // 2), interpolation=cv2.INTER_AREA)
+            )
+        return levels, k, qmin
     if floor:
         pat = textures.pattern(st.floor_kind)
         along, across = st.floor_scale
@@ -753,10 +911,16 @@ def _surface(
     img = _colour_u8(light * grey, _bgr(st.ceiling_rgb, st))
     # lamps: bright discs with a darker rim
     rim = tuple(float(v) for v in np.clip(_bgr(st.ceiling_rgb, st) * 0.8 * 255, 0, 255))
-    for p in room.lights @ room.tex_frame.T:
+    for j, p in enumerate(room.lights @ room.tex_frame.T):
         c = (p - qmin) * k - 0.5
         centre = (int(round(c[0] * 16)), int(round(c[1] * 16)))
         rad = max(16, int(round(st.lamp_radius * k * 16)))
+        if j < st.fans:  # a ceiling fan: dark blades round the lamp
+            blade = 0.55 * k * 16
+            for b in range(st.fan_blades):
+                ang = 2 * np.pi * b / st.fan_blades + j
+                tip = (int(centre[0] + blade * np.cos(ang)), int(centre[1] + blade * np.sin(ang)))
+                cv2.line(img, centre, tip, (60, 70, 80), max(1, int(0.1 * k)), cv2.LINE_AA, shift=4)
         cv2.circle(img, centre, rad + max(16, int(0.015 * k * 16)), rim, -1, cv2.LINE_AA, shift=4)
         cv2.circle(img, centre, rad, (250, 253, 255), -1, cv2.LINE_AA, shift=4)
     return [img], k, qmin
@@ -782,11 +946,12 @@ def _box_strip(
     lam = 0.62 + 0.3 * np.clip(normal @ light, -0.3, 1)
     z = box.height - (np.arange(hb) + 0.5) / k
     row_f = 1.0 - 0.35 * np.exp(-z / 0.05) + 0.12 * (z > box.height - 1.5 / k)
-    grain = "grain" if box.kind in ("cabinet", "wardrobe", "stand") else "carpet"
+    wooden = ("cabinet", "wardrobe", "stand", "kitchen_run", "island", "shelf", "table")
+    grain = "grain" if box.kind in wooden else "carpet"
     tex = cv2.resize(_resized(grain, 128, 64), (wb, hb), interpolation=cv2.INTER_LINEAR)
-    tex = 1.0 + (0.1 if box.kind in ("cabinet", "wardrobe", "stand") else 0.25) * (tex - tex.mean())
+    tex = 1.0 + (0.1 if box.kind in wooden else 0.25) * (tex - tex.mean())
     grey = (row_f[:, None] * lam[edge][None, :]).astype(np.float32) * tex
-    if box.kind in ("cabinet", "wardrobe", "stand"):
+    if box.kind in ("cabinet", "wardrobe", "stand", "kitchen_run", "island"):
         # door / drawer gaps every ~0.45 m along each face, a plinth line
         n_doors = np.maximum(1, np.round(lengths / 0.45)).astype(int)
         frac = s / lengths[edge] * n_doors[edge]
@@ -795,6 +960,8 @@ def _box_strip(
         grey[z < 0.08] *= 0.7
         if box.variant % 2:
             grey[np.abs(z - box.height * 0.55) < 0.6 / k] *= 0.65
+    elif box.kind == "shelf":  # shelves every ~35 cm, dark gaps of books between them
+        grey *= np.where((np.abs(np.mod(z, 0.35) - 0.175) < 0.15)[:, None], 0.55 + 0.4 * tex, 1.05)
     elif box.kind in ("sofa", "bed"):
         seat = np.abs(z - box.height * (0.55 if box.kind == "sofa" else 0.75)) < 0.8 / k
         grey[seat] *= 0.75
@@ -807,6 +974,8 @@ def _box_strip(
     top_grey[:1] *= 0.9
     top_grey[-1:] *= 1.05
     top_rgb = np.asarray(box.rgb) if box.kind != "bed" else np.array([0.92, 0.9, 0.86])
+    if box.kind in ("kitchen_run", "island"):
+        top_rgb = np.array([0.82, 0.8, 0.76]) if box.variant % 2 else np.array([0.25, 0.24, 0.24])
     top = _colour_u8(top_grey, _bgr(top_rgb, st))
     return faces, top, k
 

@@ -38,7 +38,7 @@ import hashlib
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +53,7 @@ from u2rle.data.render import (
     FURNITURE_PALETTE,
     RENDER_VERSION,
     Box,
+    RealLook,
     Room,
     WallFeature,
     random_style,
@@ -426,7 +427,7 @@ def _furniture(
     normal = np.stack([-unit[:, 1], unit[:, 0]], 1)  # into the room (CCW)
     keep_clear = []  # door swing areas
     for f in features:
-        if f.kind != "window":
+        if f.kind not in ("window", "picture"):
             a = pts[f.edge] + unit[f.edge] * (f.f0 * lengths[f.edge] - 0.1)
             b = pts[f.edge] + unit[f.edge] * (f.f1 * lengths[f.edge] + 0.1)
             keep_clear.append(Polygon([a, b, b + normal[f.edge] * 0.8, a + normal[f.edge] * 0.8]))
@@ -468,6 +469,115 @@ def _furniture(
     return tuple(boxes)
 
 
+# kind: (width, depth, height) ranges (m), placement ("wall": backed against a wall, "free":
+# in the open room), relative frequency. Tables and islands are solid boxes (their legs and
+# the floor under them are not modelled).
+_HOME_KINDS = {
+    "kitchen_run": ((1.8, 4.2), (0.58, 0.66), (0.86, 0.94), "wall", 0.22),
+    "island": ((1.2, 2.4), (0.8, 1.1), (0.86, 0.94), "free", 0.06),
+    "sofa": ((1.6, 2.6), (0.8, 1.0), (0.7, 0.9), "wall", 0.14),
+    "bed": ((1.3, 2.0), (1.9, 2.2), (0.45, 0.65), "wall", 0.08),
+    "table": ((0.8, 1.8), (0.7, 1.0), (0.72, 0.78), "free", 0.1),
+    "shelf": ((0.6, 1.4), (0.28, 0.4), (1.2, 2.0), "wall", 0.14),
+    "stand": ((0.9, 1.9), (0.35, 0.5), (0.4, 0.6), "wall", 0.12),
+    "rug": ((1.4, 3.0), (1.0, 2.2), (0.01, 0.015), "free", 0.14),
+}
+CLUTTER = ("basic", "home")
+HOME_CLUTTER_MEAN = 4.0  # extra objects per room (home clutter), matched on the ZInD sample
+
+
+def _home_clutter(
+    rng: np.random.Generator, pts: np.ndarray, poly: Any, cam: np.ndarray, features: tuple[WallFeature, ...],
+    hc: float, big: bool, taken: tuple[Box, ...],
+) -> tuple[tuple[Box, ...], tuple[WallFeature, ...]]:
+    """What furnished homes add: kitchen runs and islands, sofas, beds, tables, shelves, rugs, pictures.
+
+    Returns extra boxes (clear of the camera, the door swings, the windows and ``taken``) and
+    picture features (hanging between 1.1 and 2.0 m, never over another feature).
+    """
+    e = np.roll(pts, -1, axis=0) - pts
+    lengths = np.linalg.norm(e, axis=1)
+    unit = e / lengths[:, None]
+    normal = np.stack([-unit[:, 1], unit[:, 0]], 1)
+    keep_clear = []
+    for f in features:
+        if f.kind in ("door", "glass_door", "opening"):
+            a = pts[f.edge] + unit[f.edge] * (f.f0 * lengths[f.edge] - 0.1)
+            b = pts[f.edge] + unit[f.edge] * (f.f1 * lengths[f.edge] + 0.1)
+            keep_clear.append(Polygon([a, b, b + normal[f.edge] * 0.8, a + normal[f.edge] * 0.8]))
+    inner = poly.buffer(-0.005)
+    free_region = poly.buffer(-0.5)
+    camera = Point(cam)
+    placed = [Polygon(b.footprint) for b in taken]
+    kinds = tuple(_HOME_KINDS)
+    p = np.array([v[4] for v in _HOME_KINDS.values()])
+    n = int(rng.poisson(HOME_CLUTTER_MEAN * (1.6 if big else 1.0)))
+    boxes: list[Box] = []
+    for _ in range(n):
+        kind = str(rng.choice(kinds, p=p / p.sum()))
+        (w0, w1), (d0, d1), (h0, h1), where, _ = _HOME_KINDS[kind]
+        w, d, h = rng.uniform(w0, w1), rng.uniform(d0, d1), min(rng.uniform(h0, h1), hc - 0.15)
+        rgb = FURNITURE_PALETTE[rng.integers(len(FURNITURE_PALETTE))] * rng.uniform(0.8, 1.15)
+        if kind == "rug":
+            rgb = np.clip(rng.uniform(0.2, 0.8, 3), 0, 1)
+        for _ in range(10):
+            if where == "wall":
+                cand = np.flatnonzero(lengths >= w + 0.1)
+                if not len(cand):
+                    break
+                i = int(rng.choice(cand, p=lengths[cand] / lengths[cand].sum()))
+                s0 = rng.uniform(0.05, lengths[i] - w - 0.05)
+                a = pts[i] + unit[i] * s0 + normal[i] * 0.02
+                fp = np.array([a, a + unit[i] * w, a + unit[i] * w + normal[i] * d, a + normal[i] * d])
+            else:
+                if free_region.is_empty:
+                    break
+                c = _sample_inside(rng, free_region, centred=False)
+                if c is None:
+                    continue
+                ang = float(rng.uniform(0, np.pi)) if rng.random() < 0.3 else float(np.arctan2(e[0, 1], e[0, 0]))
+                u, v = np.array([np.cos(ang), np.sin(ang)]), np.array([-np.sin(ang), np.cos(ang)])
+                fp = np.array([c - u * w / 2 - v * d / 2, c + u * w / 2 - v * d / 2, c + u * w / 2 + v * d / 2,
+                               c - u * w / 2 + v * d / 2])
+            bp = Polygon(fp)
+            clear = 0.35 if kind == "rug" else 0.7
+            if not inner.contains(bp) or bp.distance(camera) < clear:
+                continue
+            if kind != "rug" and (any(bp.intersects(q) for q in keep_clear)
+                                  or any(bp.distance(q) < 0.05 for q in placed)):
+                continue
+            if where == "wall" and kind != "rug":
+                if any(f.kind == "window" and f.edge == i and h > f.z0 - 0.05
+                       and not (s0 + w < f.f0 * lengths[i] or s0 > f.f1 * lengths[i]) for f in features):
+                    continue
+            if kind != "rug":
+                placed.append(bp)
+            boxes.append(Box(fp, float(h), kind, tuple(float(c) for c in np.clip(rgb, 0, 1)),
+                             int(rng.integers(0, 4))))
+            break
+    # pictures: on free wall stretches, above furniture height
+    pics: list[WallFeature] = []
+    busy = [[(f.f0 * lengths[f.edge] - 0.15, f.f1 * lengths[f.edge] + 0.15) for f in features if f.edge == i]
+            for i in range(len(pts))]
+    for _ in range(int(rng.poisson(1.2))):
+        w = rng.uniform(0.4, 1.2)
+        cand = np.flatnonzero(lengths >= w + 0.6)
+        if not len(cand):
+            break
+        i = int(rng.choice(cand))
+        s0 = rng.uniform(0.3, lengths[i] - w - 0.3)
+        if any(not (s0 + w < a or s0 > b) for a, b in busy[i]):
+            continue
+        z0 = rng.uniform(1.1, 1.5)
+        z1 = min(hc - 0.2, z0 + rng.uniform(0.35, 0.9))
+        if z1 - z0 < 0.25:
+            continue
+        busy[i].append((s0 - 0.1, s0 + w + 0.1))
+        pics.append(WallFeature("picture", i, s0 / lengths[i], (s0 + w) / lengths[i], z0, z1, 0))
+    # boxes stand in front of the pictures' walls only when lower than the picture
+    return tuple(boxes), tuple(pics)
+
+
 def _lamps(rng: np.random.Generator, poly: Any, big: bool) -> np.ndarray:
     n = int(rng.choice([0, 1, 2, 3], p=[0.12, 0.6, 0.18, 0.1])) + 2 * big
     region = poly.buffer(-0.6)
@@ -489,19 +599,63 @@ def _rotate(p: np.ndarray, ang: float) -> np.ndarray:
     return p @ np.array([[c, -s], [s, c]]).T
 
 
+@dataclass(frozen=True)
+class BankRef:
+    """What the room generator needs to know of an appearance bank (small, picklable)."""
+
+    path: str
+    key: str
+    n_walls: int
+    n_floors: int
+    n_ceilings: int
+    n_doors: int
+    n_windows: int
+    wall_lengths: tuple[float, ...]
+    ratio: float = 0.8
+
+
+def _real_look(rng: np.random.Generator, ref: BankRef, n_edges: int,
+               features: tuple[WallFeature, ...]) -> RealLook | None:
+    """Draw which real textures a room wears (``None``: a procedural room, probability ``1 - ratio``)."""
+    if rng.random() >= ref.ratio:
+        return None
+    same = rng.random() < 0.75  # most rooms have one paint on every wall
+    first = int(rng.integers(ref.n_walls))
+    walls = []
+    for _ in range(n_edges):
+        w = first if same else int(rng.integers(ref.n_walls))
+        walls.append((w, -float(rng.uniform(0.0, 2.0 * ref.wall_lengths[w]))))
+    floor = int(rng.integers(ref.n_floors)) if ref.n_floors and rng.random() < 0.9 else -1
+    ceiling = int(rng.integers(ref.n_ceilings)) if ref.n_ceilings and rng.random() < 0.8 else -1
+    feats = []
+    for f in features:
+        pool = ref.n_doors if f.kind in ("door", "glass_door") else ref.n_windows if f.kind == "window" else 0
+        feats.append(int(rng.integers(pool)) if pool and rng.random() < 0.7 else -1)
+    return RealLook(ref.path, tuple(walls), floor, ceiling, tuple(feats), float(rng.uniform(0.85, 1.15)))
+
+
 def generate_room(
     rng: np.random.Generator,
     profile: str = "default",
     furniture: bool = True,
     room_types: Sequence[str] | None = None,
+    appearance: BankRef | None = None,
+    clutter: str = "basic",
 ) -> tuple[Room, dict[str, Any]]:
     """Draw one room from ``rng``: a :class:`~u2rle.data.render.Room` and its metadata.
 
     Independent child generators (``rng.spawn``) draw the geometry, the openings, the
     furniture and the appearance, so ``furniture=False`` gives the same room, empty.
+    With ``appearance``, a fifth child draws the real textures (:class:`RealLook`), so a
+    room's geometry does not depend on the bank. ``clutter="home"`` adds what furnished
+    homes hold (:func:`_home_clutter`, ceiling fans, brighter windows) from a sixth child.
     """
+    if clutter not in CLUTTER:
+        raise ValueError(f"unknown clutter {clutter!r}; choose one of {', '.join(CLUTTER)}")
     prof = _profile(profile)
     geo, feat, furn, look = rng.spawn(4)
+    (real_rng,) = rng.spawn(1)
+    (home_rng,) = rng.spawn(1)
     types = list(room_types) if room_types else list(ROOM_TYPES)
     p = np.array([prof.mix[t] for t in types])
     room_type = str(geo.choice(types, p=p / p.sum()))
@@ -523,6 +677,12 @@ def generate_room(
     boxes = _furniture(furn, pts, shape, cam, features, hc, room_type == "open_space")
     lamps = _lamps(furn, shape, room_type == "open_space")
     style = random_style(look)
+    if clutter == "home":
+        extra, pictures = _home_clutter(home_rng, pts, shape, cam, features, hc, room_type == "open_space", boxes)
+        boxes, features = boxes + extra, features + pictures
+        style = replace(style, window_gain=float(home_rng.uniform(1.2, 1.8)),
+                        fans=int(home_rng.random() < 0.35 and len(lamps) > 0),
+                        fan_blades=int(home_rng.choice([3, 4, 5])))
     # floor texture frame: planks along one of the room's walls (the longest), in either direction
     e = np.roll(pts, -1, axis=0) - pts
     longest = int(np.argmax(np.linalg.norm(e, axis=1)))
@@ -548,6 +708,7 @@ def generate_room(
         style=style,
         tex_frame=tex_frame,
         seed=int(look.integers(0, 2**31 - 1)),
+        real=None if appearance is None else _real_look(real_rng, appearance, len(polygon), features),
     )
     meta = {
         "source": "synthetic",
@@ -560,8 +721,10 @@ def generate_room(
         "n_doors": sum(f.kind in ("door", "glass_door") for f in features),
         "n_openings": sum(f.kind == "opening" for f in features),
         "n_windows": sum(f.kind == "window" for f in features),
+        "n_pictures": sum(f.kind == "picture" for f in features),
         "furniture": [b.kind for b in room.boxes],
         "floor": style.floor_kind,
+        "appearance": None if room.real is None else appearance.key,
     }
     return room, meta
 
@@ -587,6 +750,7 @@ class SyntheticRender:
     key: str
     cache_dir: str | None = None
     degrade: bool = True
+    camera: str = "basic"
 
     def cache_path(self, width: int) -> Path | None:
         if self.cache_dir is None:
@@ -601,7 +765,13 @@ class SyntheticRender:
             img = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if img is not None and img.shape == (width // 2, width, 3):
                 return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-        img = render_room(self.room, width, degrade=self.degrade)
+        if self.camera == "real" and self.degrade:
+            from u2rle.data.photometric import PhotometricConfig, photometric
+
+            img = render_room(self.room, width, degrade=False)
+            img = photometric(img, np.random.default_rng([self.room.seed, width, 7]), PhotometricConfig())
+        else:
+            img = render_room(self.room, width, degrade=self.degrade)
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
@@ -628,9 +798,16 @@ class SyntheticDataset(SampleList):
         degrade: bool,
         room_types: tuple[str, ...] | None,
         far_frac: float = 0.0,
+        appearance: BankRef | None = None,
+        appearance_rooms: tuple[str, ...] = (),
+        camera: str = "basic",
+        clutter: str = "basic",
     ) -> None:
-        super().__init__((), description=f"synthetic {profile} {split} seed={seed}"
+        extra = f" appearance={appearance.key} ratio={appearance.ratio}" if appearance else ""
+        super().__init__((), description=f"synthetic {profile} {split} seed={seed}{extra}"
                          + (f" far_frac={far_frac:g}" if far_frac else ""))
+        self.appearance, self.appearance_rooms, self.camera = appearance, appearance_rooms, camera
+        self.clutter = clutter
         self.n, self.seed, self.profile, self.split = n, seed, profile, split
         self.far_frac = float(far_frac)
         self.stream = STREAMS[split]
@@ -659,7 +836,8 @@ class SyntheticDataset(SampleList):
         hit = self._rooms.get(index)
         if hit is None:
             rng = np.random.default_rng([self.seed, self.stream, index])
-            hit = generate_room(rng, self.room_profile(index), self.furniture, self.room_types)
+            hit = generate_room(rng, self.room_profile(index), self.furniture, self.room_types, self.appearance,
+                                self.clutter)
             if len(self._rooms) >= ROOM_CACHE_SIZE:
                 self._rooms.pop(next(iter(self._rooms)))
             self._rooms[index] = hit
@@ -694,6 +872,12 @@ class SyntheticDataset(SampleList):
             "degrade": self.degrade,
             "room_types": list(self.room_types) if self.room_types else None,
         }
+        if self.appearance is not None:
+            params.update(appearance=self.appearance.key, appearance_ratio=self.appearance.ratio)
+        if self.camera != "basic":
+            params["camera"] = self.camera
+        if self.clutter != "basic":
+            params["clutter"] = self.clutter
         key = json.dumps(params, sort_keys=True)
         meta.update(split=self.split, index=i, seed=self.seed)
         return LayoutSample(
@@ -703,7 +887,7 @@ class SyntheticDataset(SampleList):
             polygon_m=room.polygon,
             occluders_m=(),
             name=self.name(i),
-            render=SyntheticRender(room, key, self.cache_dir, self.degrade),
+            render=SyntheticRender(room, key, self.cache_dir, self.degrade, self.camera),
             meta=meta,
         )
 
@@ -720,6 +904,14 @@ def open_synthetic(
     degrade: bool = True,
     room_types: Sequence[str] | str | None = None,
     far_frac: float = 0.0,
+    appearance: str | None = None,
+    appearance_ratio: float = 0.8,
+    appearance_split: str = "train",
+    appearance_rooms: Sequence[str] | str | None = None,
+    appearance_cache: str | Path | None = None,
+    holdout: str | None = None,
+    camera: str = "basic",
+    clutter: str = "basic",
 ) -> SyntheticDataset:
     """The synthetic dataset (lazy).
 
@@ -738,6 +930,23 @@ def open_synthetic(
             profile instead of ``profile``, chosen per index by a draw of its own (so
             ``far_frac=0`` gives exactly the plain profile's rooms and a far room is the
             ``"far"`` profile's room of the same index); ``meta["profile"]`` says which.
+        appearance: a real source for an appearance bank (:mod:`u2rle.data.appearance`),
+            ``zind:PATH`` or ``horizonnet:PATH``, its own options joined by ``;``
+            (``zind:PATH;split_seed=2;selection=all``).
+        appearance_ratio: share of rooms that wear real textures (the rest procedural).
+        appearance_split: the source split the bank is cut from (``train``, default;
+            ``val``, ``test`` or ``all``).
+        appearance_rooms: only these source rooms (``+``-joined room ids, see
+            :func:`u2rle.data.appearance.room_id`).
+        appearance_cache: bank cache folder (default ``$U2RLE_APPEARANCE_CACHE`` or
+            ``~/.cache/u2rle/appearance``).
+        holdout: a data spec whose ``test`` rooms the bank must not contain: opening
+            fails with :class:`u2rle.data.appearance.AppearanceLeak` when it does.
+        camera: ``"basic"`` (the renderer's camera model) or ``"real"`` (the fuller model
+            of :mod:`u2rle.data.photometric`).
+        clutter: ``"basic"`` (the furniture above) or ``"home"`` (plus kitchen runs and
+            islands, sofas, beds, tables, shelves, rugs, pictures, ceiling fans and brighter
+            windows; ground truth unchanged). Needs ``furniture=True``.
     """
     if not isinstance(n, (int, np.integer)) or n < 0:
         raise ValueError(f"n must be a non-negative integer, got {n!r}")
@@ -758,6 +967,16 @@ def open_synthetic(
     size = {"train": n, "val": val_size, "test": test_size}[split]
     if size is None:
         size = max(4, int(n) // 8)
+    if clutter not in CLUTTER:
+        raise ValueError(f"unknown clutter {clutter!r}; choose one of {', '.join(CLUTTER)}")
+    if camera not in ("basic", "real"):
+        raise ValueError(f"camera must be 'basic' or 'real', got {camera!r}")
+    ref, bank_rooms = None, ()
+    if appearance is not None:
+        ref, bank_rooms = _bank_ref(appearance, appearance_ratio, appearance_split, appearance_rooms,
+                                    appearance_cache, holdout)
+    elif holdout is not None or appearance_rooms is not None:
+        raise ValueError("holdout and appearance_rooms need an appearance source (appearance=zind:PATH)")
     return SyntheticDataset(
         int(size),
         int(seed),
@@ -768,7 +987,29 @@ def open_synthetic(
         bool(degrade),
         room_types,
         float(far_frac),
+        ref,
+        bank_rooms,
+        camera,
+        clutter,
     )
+
+
+def _bank_ref(source: str, ratio: float, split: str, rooms: Sequence[str] | str | None,
+              cache_dir: str | Path | None, holdout: str | None) -> tuple[BankRef, tuple[str, ...]]:
+    from u2rle.data.appearance import WALL_PX_PER_M, check_disjoint, open_bank, parse_source
+
+    if not 0.0 <= float(ratio) <= 1.0:
+        raise ValueError(f"appearance_ratio must be in [0, 1], got {ratio!r}")
+    if split not in ("train", "val", "test", "all"):
+        raise ValueError(f"appearance_split must be train, val, test or all, got {split!r}")
+    if isinstance(rooms, str):
+        rooms = tuple(r for r in rooms.split("+") if r)
+    bank, path = open_bank(source, split, tuple(rooms) if rooms else None, cache_dir)
+    if holdout is not None:
+        check_disjoint(bank.rooms, parse_source(holdout), "test")
+    ref = BankRef(str(path), bank.key, len(bank.walls), len(bank.floors), len(bank.ceilings), len(bank.doors),
+                  len(bank.windows), tuple(w.shape[1] / WALL_PX_PER_M for w in bank.walls), float(ratio))
+    return ref, bank.rooms
 
 
 # --------------------------------------------------------------------------------------
