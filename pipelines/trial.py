@@ -119,7 +119,10 @@ class TrialConfig:
     ``refine.augment.stretch_max``) and win over ``shared``. ``overlays``: how many
     validation panoramas to draw as artifacts. ``test``: also score the stages and the
     chosen policy on the test split (ablations report test numbers; a sweep evaluates
-    only its best trial on test, after selection). ``inject_failure`` (``"initial"``,
+    only its best trial on test, after selection). ``refine_init``: ``scratch`` (the
+    paper) or ``initial`` (ours: the refinement stage starts from this trial's
+    initial-stage weights, every tensor the two stages share, ``init_scope: shared``).
+    ``inject_failure`` (``"initial"``,
     ``"refine"`` or ``"merge"``) raises at that point: for testing fault tolerance.
     """
 
@@ -130,8 +133,11 @@ class TrialConfig:
     overlays: int = 3
     test: bool = False
     inject_failure: str | None = None
+    refine_init: str = "scratch"
 
     def __post_init__(self) -> None:
+        if self.refine_init not in ("scratch", "initial"):
+            raise ValueError(f"refine_init must be 'scratch' or 'initial', got {self.refine_init!r}")
         if self.inject_failure not in (None, "initial", "refine", "merge"):
             raise ValueError(f"inject_failure must be initial, refine or merge, got {self.inject_failure!r}")
 
@@ -148,7 +154,7 @@ class TrialConfig:
         """Both stages' full configs and the merge, as plain data (what the trial runs)."""
         return {"initial": to_dict(self.stage_config("initial")), "refine": to_dict(self.stage_config("refine")),
                 "merge": to_dict(self.merge), "overlays": self.overlays, "test": self.test,
-                "inject_failure": self.inject_failure}
+                "inject_failure": self.inject_failure, "refine_init": self.refine_init}
 
     def validate(self, where: str = "trial") -> TrialConfig:
         self.stage_config("initial", where)
@@ -288,6 +294,8 @@ def run_trial(
     init = cache.get_or_train(cfg_init, _stage_reporter("initial", report), progress)
     if config.inject_failure == "refine":
         raise InjectedFailure("inject_failure=refine: failing before the refinement stage, as asked")
+    if config.refine_init == "initial":  # warm start (its file digest enters the stage's cache key)
+        cfg_ref = dataclasses.replace(cfg_ref, init_checkpoint=str(init.checkpoint), init_scope="shared")
     selector = None
     if m.select_refine == "merged":
         init_val = _predictions(cache, init.checkpoint, None, f"pred-{init.key}", val_spec, val_split, cfg_init)

@@ -7,7 +7,7 @@ description: >
   metres (floor_weight metric, ours) and a cosine schedule. Validation rooms are far-rich
   too, so the merge search and the refinement checkpoint see distant walls. The study's
   other winning option, warm-starting the refinement stage from the trial's initial stage
-  (init_scope shared), needs the trial to pass its initial checkpoint and is not set here.
+  (refine_init: initial, ours), is set too.
   Score the best trial on the far profile's test split with
   u2rle evaluate --data "synthetic:n=100,seed=11,profile=far,val_size=40,test_size=100".
 trial:
@@ -26,6 +26,7 @@ trial:
     loss: {floor_weight: metric}
     select_metric: far_depth_err
   merge: {objective: depth_err_mean}
+  refine_init: initial
   overlays: 1
 space:
   refine.loss.nu: {loguniform: [1.0, 10.0]}
