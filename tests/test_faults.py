@@ -126,6 +126,7 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_sigterm_stops_the_sweep_ends_runs_killed_and_resume_completes_them(tmp_path):
     space = _space(tmp_path, "sig", [2.0, 3.0, 4.0])
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
@@ -236,6 +237,7 @@ def _assert_complete(url: str, experiment: str, n: int, restarted: bool = False)
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_30s_tracking_outage_is_carried_by_the_client_retries(tmp_path):
     port = free_port()
     space = _space(tmp_path, "outage30", [2.0, 3.0])
@@ -266,6 +268,7 @@ def test_a_30s_tracking_outage_is_carried_by_the_client_retries(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_an_outage_past_the_retry_budget_is_queued_stopped_at_the_deadline_and_resumed(tmp_path):
     port = free_port()
     space = _space(tmp_path, "outagelong", [2.0, 3.0])
@@ -391,6 +394,7 @@ def _epochs_trained(cache_root: Path) -> dict[str, list[tuple[int, int]]]:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_worker_node_dies_mid_trial_and_the_retry_resumes_from_its_last_epoch(tmp_path):
     import threading
 
@@ -452,6 +456,7 @@ def test_worker_node_dies_mid_trial_and_the_retry_resumes_from_its_last_epoch(tm
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_two_sweeps_share_one_stage_cache_on_s3_and_train_each_stage_once(tmp_path, s3):  # noqa: F811
     from pipelines.stage_cache import StageCache
 

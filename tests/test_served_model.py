@@ -254,6 +254,7 @@ def test_model_folder_from_another_revision(sweep, tmp_path, caplog):
         read_package(folder)
 
 
+@pytest.mark.long
 def test_ablation_registers_each_variants_best_seed(sweep, tmp_path):
     """``u2rle ablate --register``: per variant the seed with the best validation objective,
     aliased by the variant's name, the parent run tagged per variant."""

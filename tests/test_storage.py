@@ -209,6 +209,7 @@ def _claimant(cache_uri: str, mirror: str, env: dict[str, str], q) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_two_nodes_claiming_one_stage_train_it_once(s3, tmp_path):
     env = {k: os.environ[k] for k in (*AWS, "AWS_ENDPOINT_URL")}
     ctx = mp.get_context("spawn")
@@ -244,6 +245,7 @@ KILLABLE = textwrap.dedent("""
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_killed_claimants_lease_expires_and_another_node_resumes(s3, tmp_path):
     from pipelines.stage_cache import StageCache, stage_key
     from tests.conftest import tiny_train_config
@@ -283,6 +285,7 @@ def test_a_killed_claimants_lease_expires_and_another_node_resumes(s3, tmp_path)
 
 # --------------------------------------------------------------------------------------
 @pytest.mark.slow
+@pytest.mark.long
 def test_sweep_with_s3_storage_keeps_its_state_in_the_bucket(s3, tmp_path):
     import yaml
     from mlflow.tracking import MlflowClient
@@ -329,6 +332,7 @@ def test_sweep_with_s3_storage_keeps_its_state_in_the_bucket(s3, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_mlflow_server_keeps_artifacts_in_the_bucket(s3, tmp_path):
     from mlflow.tracking import MlflowClient
 

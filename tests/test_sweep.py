@@ -188,6 +188,7 @@ def two_node_cluster():
         subprocess.run(["ray", "stop", "--force"], capture_output=True, timeout=120)
 
 
+@pytest.mark.long
 def test_two_node_cluster_against_an_http_tracking_server(tmp_path, two_node_cluster):
     from pipelines.mlflow_server import MlflowServer
 
