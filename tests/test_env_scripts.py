@@ -68,7 +68,7 @@ def test_setup_reuses_an_environment_and_is_a_fast_no_op_when_current(tmp_path):
     (venv / ".u2rle-setup").write_text(_stamp().replace(" torch", "0 torch", 1))
     assert "would run" in _setup(venv).stderr
     (venv / ".u2rle-setup").write_text(_stamp())
-    py.write_text(f'#!/bin/sh\nexec "{sys.executable}" -I "$@"\n')  # u2rle not importable from this checkout
+    py.write_text(f'#!/bin/sh\nexec "{sys.executable}" -I -S "$@"\n')  # no site-packages: u2rle not importable
     assert "-e .[dev]" in _setup(venv).stderr
 
 
@@ -106,6 +106,8 @@ def test_tests_run_sh_finds_the_environment_and_keeps_pytest_exit_code(tmp_path)
 def test_ci_calls_exactly_the_two_commands():
     lines = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()
              if line.strip() and not line.lstrip().startswith("#")]
-    assert lines == ["set -euo pipefail", 'cd "$(dirname "$0")/.."', "bash run.sh", "bash tests/run.sh"]
+    # the README's two commands, then the minutes-long fault tests through the same test command
+    assert lines == ["set -euo pipefail", 'cd "$(dirname "$0")/.."', "bash run.sh", "bash tests/run.sh",
+                     "bash tests/run.sh -m long"]
     run = (ROOT / "run.sh").read_text()
     assert "scripts/setup_env.sh" in run and "sweep --space search_spaces/debug.yaml" in run
