@@ -187,5 +187,6 @@ def run_ablation(space_path: str | Path, seeds: list[int] | None = None, trackin
     if register:
         from pipelines.model_registry import register_variants
 
-        register_variants(tracking_uri, sweep.experiment, sweep.parent_run_id, sweep_dir, space.search.mode, model_name)
+        register_variants(tracking_uri, sweep.experiment, sweep.parent_run_id, sweep_dir,
+                          space.mode(list(overrides)), model_name)  # the direction of merge.objective
     return AblationResult(sweep.name, report, tables, runs, stage_trainings, n_trials, sweep.parent_run_id)
