@@ -23,9 +23,11 @@ the paper's fixed 0.2 m / 5 m policy, and ``merge/u_threshold``,
 trials at every step: the **merged validation objective** (``merge.objective``, its
 direction from :mod:`u2rle.objectives`). Each refinement epoch reports it with
 ``refine/epoch`` as the fidelity: the initial stage's cached validation predictions merged
-with that epoch's refinement outputs, thresholds searched as at the end
+with that epoch's refinement outputs, both thresholds searched on the grids
 (:class:`u2rle.selection.MergedSelector`); the refinement stage's ``best.pt`` is the epoch
-where it is best. Initial-stage epochs report ``objective = NaN`` and no fidelity, so they
+where it is best. That per-epoch value is a property of the stage (trials that differ only
+in the thresholds they fix share it, and the stage); the final report applies the trial's
+own fixed thresholds (the conditional search). Initial-stage epochs report ``objective = NaN`` and no fidelity, so they
 make no scheduler decision. The final report carries the merged objective of the chosen
 checkpoint and policy. ``merge_search.json`` holds the validation table the thresholds
 were chosen from.
@@ -301,8 +303,9 @@ def run_trial(
         init_val = _predictions(cache, init.checkpoint, None, f"pred-{init.key}", val_spec, val_split, cfg_init)
         if cfg_init.max_val_samples is not None and cfg_init.max_val_samples < len(init_val):
             init_val = init_val.subset(np.arange(cfg_init.max_val_samples))
-        selector = MergedSelector(init_val, objective.name, m.mode, m.u_grid, m.d_grid, m.u_threshold,
-                                  m.distance_threshold, initial_key=init.key)
+        # thresholds searched jointly here: the checkpoint is a property of the stage, shared
+        # by every trial that differs only in the thresholds it fixes (the merge search is cheap)
+        selector = MergedSelector(init_val, objective.name, m.mode, m.u_grid, m.d_grid, initial_key=init.key)
     ref = cache.get_or_train(cfg_ref, _stage_reporter("refine", report), progress, selector=selector)
     if config.inject_failure == "merge":
         raise InjectedFailure("inject_failure=merge: failing before the merge, as asked")
