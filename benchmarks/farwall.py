@@ -85,6 +85,8 @@ VARIANTS: dict[str, tuple[list[str], str]] = {
     "far40": (_refine(data=FAR40), "ours: 40 % of the training rooms from the far profile (far_frac=0.4)"),
     "combo": (_refine(*WARM, "loss.floor_weight=metric", "optim.schedule=cosine", data=FAR40),
               "ours: warm + metric + far_frac 0.4 + cosine"),
+    "combo_cold": (_refine("loss.floor_weight=metric", "optim.schedule=cosine", data=FAR40),
+                   "ours: combo without the warm start (metric + far_frac 0.4 + cosine)"),
     "depth2": (_refine("loss.floor_weight=depth2"), "ours: |y^-y| (d^2+h^2)/h"),
     "cosine": (_refine("optim.schedule=cosine"), "cosine learning-rate schedule"),
     "select_far": (_refine(*FAR_VAL_SELECT, val=FAR_VAL),

@@ -1,13 +1,14 @@
 description: >
-  The far-wall sweep (issue 11), sized for 2 CPU cores (about 10 minutes a trial): ResNet-18
+  The far-wall sweep (issue 11), sized for 2 CPU cores (about 6-10 minutes a trial): ResNet-18
   + CPHC at 128x256 on 300 synthetic rooms, searching the refinement stage's nu, the corner
-  weight lambda, the outward stretch range and the merge thresholds. Fixed settings are the
-  far-wall study's best variant (docs/farwall.md, "combo"): the refinement stage trains on
-  rooms of which 40 % come from the far profile (far_frac, ours), with the floor term in
-  metres (floor_weight metric, ours) and a cosine schedule. Validation rooms are far-rich
-  too, so the merge search and the refinement checkpoint see distant walls. The study's
-  other winning option, warm-starting the refinement stage from the trial's initial stage
-  (init_scope shared), needs the trial to pass its initial checkpoint and is not set here.
+  weight lambda, the outward stretch range and the merge thresholds. Fixed settings from the
+  far-wall study (docs/farwall.md): the refinement stage's floor term in metres
+  (floor_weight metric, ours; 0.89x the initial stage's far-bin error against 1.60x for the
+  paper's loss, one seed). Validation rooms are far-rich (far_frac 0.4) and the refinement
+  checkpoint is chosen on far_depth_err, so the merge search and the selection see distant
+  walls (a selection choice, not itself measured). The study's best option, warm-starting the
+  refinement stage from the trial's initial stage (init_scope shared; 0.65x with metric,
+  far_frac and cosine), needs the trial to pass its initial checkpoint and is not set here.
   Score the best trial on the far profile's test split with
   u2rle evaluate --data "synthetic:n=100,seed=11,profile=far,val_size=40,test_size=100".
 trial:
@@ -16,12 +17,11 @@ trial:
     val_data: "synthetic:n=300,seed=0,far_frac=0.4,val_size=40,test_size=100,split=val"
     width: 256
     model: {backbone: resnet18, compression: cphc, rnn_hidden: 64, rnn_layers: 1}
-    optim: {epochs: 6, batch_size: 8, lr: 0.0005, schedule: cosine}
+    optim: {epochs: 6, batch_size: 8, lr: 0.0005}
     workers: 0
   initial:
-    optim: {epochs: 10}
+    optim: {epochs: 10, schedule: cosine}
   refine:
-    data: "synthetic:n=300,seed=0,far_frac=0.4,val_size=40,test_size=100"
     loss: {floor_weight: metric}
     select_metric: far_depth_err
   merge: {objective: depth_err_mean}
