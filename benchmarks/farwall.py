@@ -357,7 +357,8 @@ def report(results: dict[str, dict[str, Any]], dist: dict[str, Any] | None) -> s
         lines += ["### Training columns per depth bin", "",
                   "Valid columns per epoch of the training targets (300 rooms x 256 columns), "
                   "raw and as each stage's augmentation draws them (mean of epochs 0 and 1).", "",
-                  "| data | " + " | ".join(str(k) for k in range(1, N_DEPTH_BINS + 1)) + " | >= 5 m share |",
+                  "| data | " + " | ".join(str(k) for k in range(1, N_DEPTH_BINS + 1))
+                  + " | bins 5..10 share (d >= 4 m) |",
                   "|---|" + "---:|" * (N_DEPTH_BINS + 1)]
         seen_raw = set()
         for name, d in dist.items():
