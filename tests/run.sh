@@ -15,6 +15,8 @@ if [ -n "${PYTHON:-}" ]; then
 else
   PY="$(bash scripts/setup_env.sh)"
 fi
+# the environment's command-line tools (ray, mlflow, uvicorn) come first on PATH
+export PATH="$(dirname "$(command -v "$PY")"):$PATH"
 if [ "$(id -u)" = 0 ] && command -v ip >/dev/null 2>&1 && ip netns add "u2rle-test-$$" 2>/dev/null; then
   trap 'ip netns del "u2rle-test-$$" 2>/dev/null || true' EXIT
   ip netns exec "u2rle-test-$$" ip link set lo up

@@ -101,8 +101,9 @@ def test_searched_policy_when_thresholds_are_not_fixed(tmp_path):
     # The default objective (mean depth error, lower is better) over the default grid,
     # recomputed by brute force on the trial's own cached validation predictions: the
     # trial reports the grid's minimum, at the policy it chose.
-    (pred_file,) = (tmp_path / "cache" / "predictions").glob("predictions-*.npz")
-    pset = PredictionSet.load(pred_file)
+    # the trial caches the initial stage alone (for the refinement's selection) and both stages
+    (pset,) = [p for p in map(PredictionSet.load, (tmp_path / "cache" / "predictions").glob("predictions-*.npz"))
+               if p.has_refinement]
     table = _brute_force_depth_err(pset, DEFAULT_U_GRID, DEFAULT_D_GRID)
     assert res.metrics["objective"] == pytest.approx(table.min(), rel=1e-9)
     i = int(np.flatnonzero(DEFAULT_U_GRID == res.policy.u_threshold)[0])

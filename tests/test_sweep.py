@@ -243,7 +243,8 @@ def test_summary_json_written(tmp_path):
     rows = [ln for ln in lines[lines.index(HEADER) + 1:] if ln.split()[1:2] and ln.split()[1] in
             ("RUNNING", "TERMINATED", "ERROR", "STOPPED")]
     assert sum(r.split()[1] == "TERMINATED" for r in rows) == 2
-    assert len(lines) <= len(rows) + 6 and len(out.stderr.splitlines()) <= 5, out.stdout + out.stderr
+    # header, rows, the summary (5 lines) and the registered model's line
+    assert len(lines) <= len(rows) + 7 and len(out.stderr.splitlines()) <= 5, out.stdout + out.stderr
     assert "Trial status" not in out.stdout and "(tune_trial pid=" not in out.stdout + out.stderr
     (summary,) = list((tmp_path / "sweeps").glob("*/summary.json"))
     data = json.loads(summary.read_text())
