@@ -12,25 +12,27 @@ from pathlib import Path
 
 HEADLINES = [
     ("forward_b1_s/resnet50-hcm-512x1024", "ResNet-50 + HCM (HorizonNet-style) forward, batch 1, 512×1024", "{:.2f} s"),
-    ("forward_b1_s/resnet50-cphc-512x1024", "ResNet-50 + CPHC forward, batch 1, 512×1024", "{:.2f} s"),
-    ("forward_backward_b2_s/resnet50-cphc-512x1024", "ResNet-50 + CPHC forward+backward, batch 2, 512×1024",
+    ("forward_b1_s/resnet50-cphc-512x1024", "ResNet-50 + CPHC-attn forward, batch 1, 512×1024 (measured before the paper CPHC)", "{:.2f} s"),
+    ("forward_backward_b2_s/resnet50-cphc-512x1024", "ResNet-50 + CPHC-attn forward+backward, batch 2, 512×1024",
      "{:.2f} s"),
-    ("two_stage_vs_hcm_forward_ratio", "two-stage inference (2 × CPHC + merge) / one HCM forward, fp32 (target ≤ 1.5)",
+    ("two_stage_vs_hcm_forward_ratio", "two-stage inference (2 × CPHC-attn + merge) / one HCM forward, fp32 (target ≤ 1.5)",
      "{:.2f}×"),
-    ("two_stage_bf16_vs_hcm_fp32_ratio", "two-stage in bf16 + channels-last / one HCM forward in fp32 (target < 0.5)",
+    ("two_stage_bf16_vs_hcm_fp32_ratio", "two-stage (CPHC-attn) in bf16 + channels-last / one HCM forward in fp32 (target < 0.5)",
      "{:.2f}×"),
     ("bf16_floor_diff_px_median", "bf16 vs fp32 floor boundary, median difference at 512 px height", "{:.3f} px"),
-    ("train_peak_rss_gb", "training peak memory, ResNet-50 + CPHC, batch 2, 512×1024 (target ≤ 4.3 GB)", "{:.2f} GB"),
+    ("train_peak_rss_gb", "training peak memory, ResNet-50 + CPHC-attn, batch 2, 512×1024 (target ≤ 4.3 GB)", "{:.2f} GB"),
     ("train_peak_rss_gb/hcm", "training peak memory, ResNet-50 + HCM, same setting", "{:.2f} GB"),
     ("synthetic_render_panos_per_s", "synthetic panoramas rendered per second, 512×1024, one core (target 50)",
      "{:.0f} /s"),
+    ("synthetic_render_real_appearance_panos_per_s", "the same with real appearance and home clutter (load average "
+     "≈ 3; 21.9 /s without, same session)", "{:.0f} /s"),
     ("loader_vs_step_ratio/ablation", "data loader rate / training consumption rate (128×256, ResNet-18, batch 8)",
      "{:.1f}×"),
     ("merge_search_policies_per_s",
      "merge policies scored per second, depth objective, 1000 panoramas (target ≥ 1000)", "{:,.0f} /s"),
     ("merge_search_iou_policies_per_s", "merge policies scored per second, 2D IoU objective, 1000 panoramas",
      "{:,.0f} /s"),
-    ("sweep_overhead_s_per_trial", "sweep overhead per trial (Ray Tune + MLflow, trials' own work removed)",
+    ("sweep_overhead_s_per_trial", "sweep overhead per trial (Ray Tune + MLflow, trials' own work removed; before actor reuse)",
      "{:.1f} s"),
     ("ablation_stage_cache_saving", "stage trainings saved by the stage cache on the ablation grid", "{:.0%}"),
     ("predict_folder_panos_per_s", "`u2rle predict` over 23 real 2048×1024 panoramas, both stages + merge + JSON, "
@@ -38,8 +40,13 @@ HEADLINES = [
     ("horizonnet_folder_panos_per_s", "HorizonNet's inference.py on the same panoramas, same run (ResNet-50 + LSTM, "
      "fp32, with its post-processing)", "{:.3g} /s"),
     ("horizonnet_folder_panos_per_s/network_only", "HorizonNet, network pass only, same run", "{:.3g} /s"),
-    ("predict_vs_horizonnet_ratio", "`u2rle predict` / HorizonNet inference.py panoramas per second (target ≥ 2)",
-     "{:.2f}×"),
+    ("predict_vs_horizonnet_ratio", "`u2rle predict` / HorizonNet inference.py panoramas per second (target ≥ 2; "
+     "measured at load average 13–22)", "{:.2f}×"),
+    ("model_cost/gmac/resnet50-cphc-initial", "ResNet-50 + paper CPHC, one stage at 512×1024 (HCM: 71.5)", "{:.1f} GMAC"),
+    ("serve_p95_latency_s", "served model (`mlflow models serve`), 8 clients × 50 real panoramas, p95 latency "
+     "(ResNet-18 + CPHC 256×512, load average 24)", "{:.2f} s"),
+    ("serve_requests_per_s", "served model, same run, requests answered correctly per second (none failed)",
+     "{:.1f} /s"),
     ("gpu_train_samples_per_s", "GPU: training samples/s, paper recipe (ResNet-50 + CPHC, 512×1024, batch 40, bf16, "
      "channels-last; target ≥ 300)", "{:.0f} /s"),
     ("gpu_loader_samples_per_s", "GPU: data loader samples/s (configured workers)", "{:.0f} /s"),
