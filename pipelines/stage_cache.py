@@ -132,6 +132,14 @@ class StageEntry:
     history: list[dict[str, Any]]
 
 
+def _write_done(path: Path, result: TrainResult, cfg: TrainConfig) -> None:
+    """Mark a stage entry complete (atomically): its best epoch, score and config."""
+    tmp = path / ".DONE.tmp"
+    tmp.write_text(json.dumps({"best_epoch": result.best_epoch, "best_score": result.best_score,
+                               "config": to_dict(cfg)}, indent=2))
+    tmp.replace(path / "DONE")
+
+
 class StageCache:
     """Train-once storage of stages under ``root`` (see the module docstring)."""
 
@@ -247,10 +255,7 @@ class StageCache:
             log.info("stage %s: training into %s%s", cfg.stage, path, " (resuming)" if resume else "")
             result: TrainResult = train(cfg, path, resume=resume, report=_logging_epochs(path, report),
                                         progress=progress, keep_last=False, selector=selector)
-            tmp = path / ".DONE.tmp"
-            tmp.write_text(json.dumps({"best_epoch": result.best_epoch, "best_score": result.best_score,
-                                       "config": to_dict(cfg)}, indent=2))
-            tmp.replace(path / "DONE")
+            _write_done(path, result, cfg)
             return StageEntry(key, path, result.best_checkpoint, True, waited, result.history)
 
     def _get_or_train_remote(self, cfg: TrainConfig, key: str, identity: dict[str, Any], report,
@@ -293,10 +298,7 @@ class StageCache:
 
             result: TrainResult = train(cfg, path, resume=resume, report=_logging_epochs(path, upload_then_report),
                                         progress=progress, keep_last=False, selector=selector)
-            tmp = path / ".DONE.tmp"
-            tmp.write_text(json.dumps({"best_epoch": result.best_epoch, "best_score": result.best_score,
-                                       "config": to_dict(cfg)}, indent=2))
-            tmp.replace(path / "DONE")
+            _write_done(path, result, cfg)
             self.remote.upload_dir(path, rel, skip={"DONE", "last.pt"})
             self.remote.put_file(f"{rel}/DONE", path / "DONE")  # written last: the entry is complete
             try:
