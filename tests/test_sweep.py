@@ -143,9 +143,12 @@ def test_resume_after_the_driver_is_killed(tmp_path):
             assert time.monotonic() < deadline, "no finished trial was saved in time"
             time.sleep(0.2)
     finally:
+        # the driver and what it started (its Ray instance's GCS, raylet and workers), not
+        # other Ray instances on the machine (`ray stop` would stop them all)
+        started = _descendants(driver.pid)
         os.killpg(driver.pid, signal.SIGKILL)
         driver.wait()
-    subprocess.run(["ray", "stop", "--force"], capture_output=True, timeout=120)
+        _kill(started)
     saved = _terminated_in_saved_state(sweep_dir)
     finished_before = {p.parent.name: p.stat().st_mtime for p in trials.glob("*/result.json")}
     assert saved <= set(finished_before) and len(finished_before) < 5
@@ -168,9 +171,45 @@ def test_resume_after_the_driver_is_killed(tmp_path):
     assert len(list((sweep_dir / "cache" / "stages").glob("*/DONE"))) == 6
 
 
+def _descendants(pid: int) -> list:
+    import psutil
+
+    try:
+        return psutil.Process(pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
+
+
+def _kill(procs: list) -> None:
+    import psutil
+
+    for p in procs:
+        try:
+            p.kill()
+        except psutil.NoSuchProcess:
+            pass
+    psutil.wait_procs(procs, timeout=30)
+
+
+def _ray_processes(port: int) -> set[int]:
+    """Processes of the Ray cluster whose GCS listens on ``port`` (found by their command lines)."""
+    import psutil
+
+    out = set()
+    for p in psutil.process_iter(["pid", "cmdline"]):
+        cmd = " ".join(p.info["cmdline"] or [])
+        if "ray" in cmd and str(port) in cmd:
+            out.add(p.info["pid"])
+    return out
+
+
 @pytest.fixture
 def two_node_cluster():
-    """A real multi-node Ray cluster on this machine: a head and one worker node."""
+    """A real multi-node Ray cluster on this machine: a head and one worker node. Torn
+    down by stopping the processes it started (not `ray stop`, which would stop every Ray
+    instance on the machine)."""
+    import psutil
+
     from pipelines.mlflow_server import free_port
 
     port = free_port()
@@ -185,7 +224,14 @@ def two_node_cluster():
             assert r.returncode == 0, r.stderr[-2000:]
         yield f"127.0.0.1:{port}"
     finally:
-        subprocess.run(["ray", "stop", "--force"], capture_output=True, timeout=120)
+        procs = []
+        for pid in _ray_processes(port):
+            try:
+                proc = psutil.Process(pid)
+                procs += [proc, *proc.children(recursive=True)]
+            except psutil.NoSuchProcess:
+                pass
+        _kill(procs)
 
 
 @pytest.mark.long
