@@ -845,7 +845,7 @@ def run_sweep(
         if best_trial_id and trial_fn:
             evaluate_test = False  # a stub trial has no stages to score on test
         if best_trial_id:
-            best_run = tracker.find_run(**{"u2rle.trial_id": best_trial_id, "mlflow.parentRunId": parent_id})
+            best_run = _trial_run_id(tracker, best_trial_id, parent_id)
             tracker.set_tags(parent_id, {"u2rle.best_trial_id": best_trial_id,
                                          "u2rle.best_trial_run_id": best_run or "",
                                          "u2rle.objective": objective.name, "u2rle.mode": mode})
@@ -898,6 +898,20 @@ def run_sweep(
         stop.__exit__(None, None, None)
         if started_ray:
             ray.shutdown()
+
+
+def _trial_run_id(tracker: Tracker, trial_id: str, parent_id: str) -> str | None:
+    """The MLflow run of a trial: known to this driver's callback (also during a tracking
+    outage, where a search cannot be made), else found by its tags."""
+    for cb in list(MlflowDriverCallback.live):
+        if trial_id in cb._runs:
+            run_id = tracker.resolve(cb._runs[trial_id])
+            return None if run_id.startswith("pending-") else run_id  # not created yet (outage)
+    try:
+        return tracker.find_run(**{"u2rle.trial_id": trial_id, "mlflow.parentRunId": parent_id})
+    except Exception as exc:  # noqa: BLE001 - a read during an outage: the tag is left out
+        log.warning("tracking: could not look up the run of trial %s: %s", trial_id, exc)
+        return None
 
 
 def choose_best(grid, sweep_dir: Path, objective: Objective):
