@@ -866,7 +866,13 @@ def run_sweep(
             from pipelines.model_registry import register_sweep_best
 
             _pull_trial(base, best_trial_id, with_stages=True)  # its stages on this node (bucket storage)
-            model_uri = register_sweep_best(tracking_uri, experiment, parent_id, sweep_dir, best_trial_id, model_name)
+            try:
+                model_uri = register_sweep_best(tracking_uri, experiment, parent_id, sweep_dir, best_trial_id,
+                                                model_name)
+            except Exception as exc:  # noqa: BLE001 - e.g. the tracking server is away: --resume registers it
+                log.warning("the best trial was not registered as a model (%s); `u2rle sweep --resume %s` "
+                            "registers it", exc, name)
+                tracker.set_tags(parent_id, {"u2rle.model_error": str(exc)[-2000:]})
         from pipelines.stage_cache import StageCache
 
         stage_trainings = len(StageCache(_trial_storage(base)[1]).done_keys())
