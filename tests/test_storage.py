@@ -314,7 +314,9 @@ def test_sweep_with_s3_storage_keeps_its_state_in_the_bucket(s3, tmp_path):
     assert len([n for n in names if n.startswith("cache/predictions/") and n.endswith(".npz")]) >= 1
     results = [n for n in names if n.startswith("trials/") and n.endswith("/result.json")]
     assert len(results) == 2
-    assert any("/checkpoint_" in n for n in names)  # Tune's trial checkpoints
+    # a trial's checkpoints are its stages' (Tune keeps no per-report checkpoint: a restarted
+    # trial resumes from the stage cache), and they are in the bucket
+    assert len([n for n in names if n.startswith("cache/stages/") and n.endswith("/best.pt")]) == 2
     summary = json.loads(ObjectStore(s3, "sweeps/s3sweep").get_bytes("summary.json")[0])
     assert summary["n_trials"] == 2 and summary["stage_trainings"] == 2 and summary["best_policy"]
     client = MlflowClient(uri)
