@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -232,6 +233,10 @@ def two_node_cluster():
             except psutil.NoSuchProcess:
                 pass
         _kill(procs)
+        # `ray start --head` points later `ray.init()` calls at this cluster; `ray stop` removes it
+        current = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
+        if current.is_file() and current.read_text().strip().endswith(f":{port}"):
+            current.unlink()
 
 
 @pytest.mark.long
