@@ -190,3 +190,26 @@ def test_trial_choices_never_read_test(tmp_path, monkeypatch):
     assert record["chosen"]["score"] == pytest.approx(max(row))
     assert record["chosen"]["distance_threshold"] == record["d_grid"][int(np.argmax(row))]
     assert clean.metrics["objective"] == pytest.approx(clean.metrics["val/iou2d"])
+
+
+def test_evaluate_searches_on_val_and_refuses_to_tune_on_what_it_reports(tmp_path, tiny_config, capsys):
+    from u2rle.cli import main
+    from u2rle.evaluate import cached_predictions
+    from u2rle.train import train
+
+    data = "synthetic:n=8,seed=3,val_size=3,test_size=3"
+    ckpts = [train(tiny_config(tmp_data=data, stage=s, width=128), tmp_path / s, progress=False).best_checkpoint
+             for s in ("initial", "refine")]
+    args = ["evaluate", "--initial", str(ckpts[0]), "--refine", str(ckpts[1]), "--data", data,
+            "--search", "iou2d", "--out"]
+    assert main([*args, str(tmp_path / "test"), "--split", "test"]) == 0
+    meta = json.loads((tmp_path / "test" / "metrics.json").read_text())
+    assert meta["policy"]["searched_on"] == "val" and meta["split"] == "test"
+    vset = cached_predictions(ckpts[0], ckpts[1], data, "val", tmp_path / "independent")
+    want = search_policy(vset, "iou2d")  # the search on val, computed here on its own
+    assert (meta["policy"]["u_threshold"], meta["policy"]["distance_threshold"]) == \
+        (want.policy.u_threshold, want.policy.distance_threshold)
+    for split in ("val", "all"):
+        assert main([*args, str(tmp_path / split), "--split", split]) == 2
+        assert "would tune on the split it reports" in capsys.readouterr().err
+        assert not (tmp_path / split / "metrics.json").exists()
