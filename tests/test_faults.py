@@ -451,8 +451,10 @@ def test_worker_node_dies_mid_trial_and_the_retry_resumes_from_its_last_epoch(tm
     assert sum(len(v) for v in trained.values()) == 8
     for rows in trained.values():
         assert [e for e, _ in rows] == list(range(1, len(rows) + 1))
-    resumed = [rows for rows in trained.values() if removed[0] in {p for _, p in rows}]
-    assert len(resumed) == 1 and len({p for _, p in resumed[0]}) == 2  # begun on the dead node, ended elsewhere
+    # one stage was begun on the dead node and ended elsewhere (the dead trial process, reused
+    # by Tune, may have trained an earlier stage whole)
+    split = [rows for rows in trained.values() if len({p for _, p in rows}) == 2]
+    assert len(split) == 1 and removed[0] in {p for _, p in split[0]}
 
 
 @pytest.mark.slow
