@@ -1,7 +1,7 @@
 """Pipeline cases: sweep overhead through Ray Tune + MLflow, and the stage cache's saving
 on the ablation grid (one process per case; ``run_all.py`` runs them).
 
-    python benchmarks/bench_sweep.py overhead [--trials 4]
+    python benchmarks/bench_sweep.py overhead [--trials 4] [--marginal 12]
     python benchmarks/bench_sweep.py cache_saving [--seeds 0,1]
 
 Overhead per trial = (sweep wall time - the trials' own time) / K, with trials run one at a
@@ -55,6 +55,10 @@ def _profiled(tmp: str) -> tuple[dict, Any]:
 
     for attr in ("__init__", "start_run", "end_run", "log_params", "log_metrics", "set_tags", "log_artifacts"):
         wrap(Tracker, attr, f"driver: mlflow {attr.strip('_')}")
+    import pipelines.model_registry as registry
+
+    wrap(registry, "register_sweep_best", "driver: register the champion model")
+    wrap(registry, "log_trial_model", "driver: register: log the model (pyfunc)")
     wrap(sweep, "_init_ray", "driver: ray.init")
     wrap(ray, "shutdown", "driver: ray.shutdown")
     from ray.tune import Tuner
@@ -88,15 +92,15 @@ def _trial_profile(trial_dirs: list[Path]) -> dict[str, Any]:
     return prof
 
 
-def case_overhead(args) -> list[dict]:
+def _one_sweep(k: int) -> tuple[float, list[float], dict[str, Any]]:
+    """One sweep of ``k`` tiny trials, one at a time: wall seconds, each trial's own seconds, profile."""
     from pipelines.sweep import run_sweep
 
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     with tempfile.TemporaryDirectory(prefix="u2rle-bench-") as tmp:
         space = Path(tmp) / "overhead.yaml"
         space.write_text(yaml.safe_dump({
             "trial": {"shared": TINY, "overlays": 0},
-            "space": {"merge.u_threshold": {"grid": [round(0.05 * (i + 1), 3) for i in range(args.trials)]}},
+            "space": {"merge.u_threshold": {"grid": [round(0.05 * (i + 1), 3) for i in range(k)]}},
             "search": {"searcher": "grid", "num_samples": 1, "max_concurrent": 1},
             "resources": {"cpu": 1}}))
         saved, timings = _profiled(tmp)
@@ -111,13 +115,34 @@ def case_overhead(args) -> list[dict]:
         trial_dirs = sorted((Path(tmp) / "sweeps" / res.name / "trials").iterdir())
         own = [json.loads((d / "result.json").read_text())["metrics"]["time/trial_s"] for d in trial_dirs
                if (d / "result.json").is_file()]
-        profile = {"driver": timings.as_dict(), **_trial_profile(trial_dirs)}
+        return wall, own, {"driver": timings.as_dict(), **_trial_profile(trial_dirs)}
+
+
+def case_overhead(args) -> list[dict]:
+    """Overhead per trial of a K-trial sweep, and (with ``--marginal K2``) its split into a
+    fixed cost per sweep and a marginal cost per trial from a second, longer sweep run
+    right after: ``marginal = (overhead(K2) - overhead(K)) / (K2 - K)``."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    wall, own, profile = _one_sweep(args.trials)
     k = len(own)
     cfg = {"trials": k, "concurrency": 1, "tracking": "sqlite (driver-side MLflow)", "searcher": "grid",
-           "includes": "ray.init/shutdown, Tune scheduling, trial processes, MLflow parent+child runs, artifacts",
+           "includes": "ray.init/shutdown, Tune scheduling, trial processes, MLflow parent+child runs, artifacts, "
+                       "registering the best trial's model",
            "sweep_wall_s": wall, "trials_own_s": sum(own)}
-    return [record("sweep_overhead_s_per_trial", (wall - sum(own)) / k, "s", cfg, profile=profile),
+    recs = [record("sweep_overhead_s_per_trial", (wall - sum(own)) / k, "s", cfg, profile=profile),
             record("sweep_wall_s", wall, "s", cfg)]
+    if args.marginal:
+        wall2, own2, profile2 = _one_sweep(args.marginal)
+        k2 = len(own2)
+        over1, over2 = wall - sum(own), wall2 - sum(own2)
+        marginal = (over2 - over1) / (k2 - k)
+        cfg2 = {**cfg, "trials": [k, k2], "sweep_wall_s": [wall, wall2], "trials_own_s": [sum(own), sum(own2)],
+                "overhead_s": [over1, over2]}
+        recs += [record("sweep_overhead_marginal_s_per_trial", marginal, "s", cfg2, profile=profile2,
+                        note=f"(overhead of {k2} trials - overhead of {k}) / {k2 - k}"),
+                 record("sweep_overhead_fixed_s", over1 - k * marginal, "s", cfg2,
+                        note="per sweep: Ray start/stop, MLflow store, first trial process, model registration")]
+    return recs
 
 
 def case_cache_saving(args) -> list[dict]:
@@ -146,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("case", choices=["overhead", "cache_saving"])
     ap.add_argument("--trials", type=int, default=4)
+    ap.add_argument("--marginal", type=int, default=0, help="also run a sweep of this many trials (fixed vs marginal cost)")
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)

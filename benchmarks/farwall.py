@@ -41,12 +41,12 @@ from u2rle.evaluate import cached_predictions  # noqa: E402
 from u2rle.inference import evaluate_model  # noqa: E402
 from u2rle.merge import MergePolicy, search_policy  # noqa: E402
 from u2rle.metrics import N_DEPTH_BINS, depth_bin_labels, evaluate_predictions, floor_depth_m  # noqa: E402
-from u2rle.tables import paper_table  # noqa: E402
+from u2rle.tables import load_paper_tables, paper_table  # noqa: E402
 from u2rle.train import TrainConfig, model_from_checkpoint, train  # noqa: E402
 
 log = logging.getLogger("farwall")
 
-OUT = ROOT / "runs" / "farwall"
+BASE = ROOT / "runs" / "farwall"
 RENDER = "cache_dir=runs/farwall/render"  # relative to the repository root (the script runs there)
 TRAIN_N = 300
 TRAIN_DATA = f"synthetic:n={TRAIN_N},seed=0,val_size=40,test_size=10,{RENDER}"
@@ -57,15 +57,21 @@ EVAL_SETS = {
     "far": f"synthetic:n=100,seed=11,profile=far,val_size=40,test_size=100,{RENDER}",
     "default": f"synthetic:n=100,seed=12,val_size=40,test_size=100,{RENDER}",
 }
-SHARED = [
-    "width=256", "model.backbone=resnet18", "model.compression=cphc", "model.rnn_hidden=64", "model.rnn_layers=1",
-    "optim.batch_size=8", "optim.lr=0.0005", "workers=0", "seed=0",
-]
 INITIAL_EPOCHS = 10
-EPOCHS = 6  # every refinement variant (the machine is shared: ~2.5 min per epoch under load)
-INITIAL = [*SHARED, "stage=initial", f'data="{TRAIN_DATA}"', f"optim.epochs={INITIAL_EPOCHS}",
-           "optim.schedule=cosine"]
+EPOCHS = 6  # every refinement variant
+FAR40 = TRAIN_DATA.replace(",val_size", ",far_frac=0.4,val_size")
+FAR_VAL_SELECT = ("select_metric=far_depth_err",)
+# the variants run for every seed of the seed study (--seed 1, 2, ...)
+SEED_VARIANTS = ("baseline", "combo")
+
+# Set by configure(seed): the training seed changes the initialisation, the batch order and
+# the augmentation draws of both stages; the rooms (data seeds) and the test sets stay fixed.
+SEED = 0
+OUT = BASE / "seed0"
+SHARED: list[str] = []
+INITIAL: list[str] = []
 INITIAL_CKPT = OUT / "stages" / "initial" / "best.pt"
+VARIANTS: dict[str, tuple[list[str], str]] = {}
 
 
 def _refine(*extra: str, data: str = TRAIN_DATA, epochs: int = EPOCHS, val: str = DEFAULT_VAL) -> list[str]:
@@ -73,28 +79,38 @@ def _refine(*extra: str, data: str = TRAIN_DATA, epochs: int = EPOCHS, val: str 
     return [*SHARED, "stage=refine", f'data="{data}"', f'val_data="{val}"', f"optim.epochs={epochs}", *extra]
 
 
-FAR_VAL_SELECT = ("select_metric=far_depth_err",)
-WARM = (f'init_checkpoint="{INITIAL_CKPT}"', "init_scope=shared")
-FAR40 = TRAIN_DATA.replace(",val_size", ",far_frac=0.4,val_size")
+def configure(seed: int) -> None:
+    """Point the study at one training seed: its folder, stage configs and variants."""
+    global SEED, OUT, SHARED, INITIAL, INITIAL_CKPT, VARIANTS
+    SEED = seed
+    OUT = BASE / f"seed{seed}"
+    SHARED = ["width=256", "model.backbone=resnet18", "model.compression=cphc", "model.rnn_hidden=64",
+              "model.rnn_layers=1", "optim.batch_size=8", "optim.lr=0.0005", "workers=0", f"seed={seed}"]
+    INITIAL = [*SHARED, "stage=initial", f'data="{TRAIN_DATA}"', f"optim.epochs={INITIAL_EPOCHS}",
+               "optim.schedule=cosine"]
+    INITIAL_CKPT = OUT / "stages" / "initial" / "best.pt"
+    warm = (f'init_checkpoint="{INITIAL_CKPT}"', "init_scope=shared")
+    # name -> (refinement overrides, what it tests, ours or the paper's)
+    VARIANTS = {
+        "baseline": (_refine(), "paper: |y^-y| d + 5 L1 depth, stretch U(1, 2.5), from scratch, constant lr"),
+        "warm": (_refine(*warm), "ours: warm start from the initial stage (init_scope: shared)"),
+        "metric": (_refine("loss.floor_weight=metric"), "ours: floor term in metres (Huber 0.5 m, clip 20 m)"),
+        "far40": (_refine(data=FAR40), "ours: 40 % of the training rooms from the far profile (far_frac=0.4)"),
+        "combo": (_refine(*warm, "loss.floor_weight=metric", "optim.schedule=cosine", data=FAR40),
+                  "ours: warm + metric + far_frac 0.4 + cosine"),
+        "combo_cold": (_refine("loss.floor_weight=metric", "optim.schedule=cosine", data=FAR40),
+                       "ours: combo without the warm start (metric + far_frac 0.4 + cosine)"),
+        "depth2": (_refine("loss.floor_weight=depth2"), "ours: |y^-y| (d^2+h^2)/h"),
+        "cosine": (_refine("optim.schedule=cosine"), "cosine learning-rate schedule"),
+        "select_far": (_refine(*FAR_VAL_SELECT, val=FAR_VAL),
+                       "checkpoint chosen on far-wall validation error (far val set)"),
+        "plain": (_refine("loss.distance_aware=false"), "paper ablation: plain L1 floor, no depth term"),
+        "stretch1": (_refine("augment.stretch_max=1.0"), "no outward stretch (k = 1)"),
+        "long_cosine": (_refine("optim.schedule=cosine", epochs=2 * EPOCHS), "twice the epochs, cosine"),
+    }
 
-# name -> (refinement overrides, what it tests, ours or the paper's)
-VARIANTS: dict[str, tuple[list[str], str]] = {
-    "baseline": (_refine(), "paper: |y^-y| d + 5 L1 depth, stretch U(1, 2.5), from scratch, constant lr"),
-    "warm": (_refine(*WARM), "ours: warm start from the initial stage (init_scope: shared)"),
-    "metric": (_refine("loss.floor_weight=metric"), "ours: floor term in metres (Huber 0.5 m, clip 20 m)"),
-    "far40": (_refine(data=FAR40), "ours: 40 % of the training rooms from the far profile (far_frac=0.4)"),
-    "combo": (_refine(*WARM, "loss.floor_weight=metric", "optim.schedule=cosine", data=FAR40),
-              "ours: warm + metric + far_frac 0.4 + cosine"),
-    "combo_cold": (_refine("loss.floor_weight=metric", "optim.schedule=cosine", data=FAR40),
-                   "ours: combo without the warm start (metric + far_frac 0.4 + cosine)"),
-    "depth2": (_refine("loss.floor_weight=depth2"), "ours: |y^-y| (d^2+h^2)/h"),
-    "cosine": (_refine("optim.schedule=cosine"), "cosine learning-rate schedule"),
-    "select_far": (_refine(*FAR_VAL_SELECT, val=FAR_VAL),
-                   "checkpoint chosen on far-wall validation error (far val set)"),
-    "plain": (_refine("loss.distance_aware=false"), "paper ablation: plain L1 floor, no depth term"),
-    "stretch1": (_refine("augment.stretch_max=1.0"), "no outward stretch (k = 1)"),
-    "long_cosine": (_refine("optim.schedule=cosine", epochs=2 * EPOCHS), "twice the epochs, cosine"),
-}
+
+configure(0)
 FAR_BINS = list(range(5, N_DEPTH_BINS + 1))
 NEAR_BINS = [1, 2, 3, 4]
 
@@ -244,7 +260,7 @@ def run_variant(name: str) -> dict[str, Any]:
         "best": hist["best"], "history": hist["epochs"],
         "curve": json.loads(curve_path.read_text()) if curve_path.is_file() else [],
         "test": evaluate_run(ckpt), "train_set": train_set_error(ckpt), "bias": signed_bias(ckpt),
-        "command": f"OMP_NUM_THREADS=1 python benchmarks/farwall.py --only {name}",
+        "seed": SEED, "command": f"OMP_NUM_THREADS=1 python benchmarks/farwall.py --seed {SEED} --only {name}",
     }
     result_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = result_path.with_suffix(".tmp")
@@ -376,51 +392,163 @@ def report(results: dict[str, dict[str, Any]], dist: dict[str, Any] | None) -> s
     return "\n".join(lines)
 
 
-def write_report(path: Path) -> None:
-    results = {}
-    for name in VARIANTS:
-        p = OUT / "results" / f"{name}.json"
-        if p.is_file():
-            results[name] = json.loads(p.read_text())
-            if "bias" not in results[name]:  # added after the first runs: from the prediction cache
-                results[name]["bias"] = signed_bias(OUT / "refine" / name / "best.pt")
-                p.write_text(json.dumps(results[name], indent=1))
-    dpath = OUT / "results" / "_distribution.json"
-    dist = json.loads(dpath.read_text()) if dpath.is_file() else None
-    text = report(results, dist)
-    doc = path.read_text() if path.is_file() else "# Far walls\n\n<!-- tables:start -->\n<!-- tables:end -->\n"
-    start, end = "<!-- tables:start -->", "<!-- tables:end -->"
+def seed_results() -> dict[str, dict[int, dict[str, Any]]]:
+    """``variant -> seed -> result`` over every seed folder of the study."""
+    out: dict[str, dict[int, dict[str, Any]]] = {}
+    for d in sorted(BASE.glob("seed*/results")):
+        seed = int(d.parent.name[len("seed"):])
+        for p in sorted(d.glob("*.json")):
+            if not p.name.startswith("_"):
+                out.setdefault(p.stem, {})[seed] = json.loads(p.read_text())
+    return out
+
+
+def _stats(values: list[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (0 for one value)."""
+    a = np.asarray(values, float)
+    return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
+
+
+def _pm(values: list[float], fmt: str = ".3f", scale: float = 1.0) -> str:
+    m, sd = _stats([scale * v for v in values])
+    return f"{m:{fmt}} ± {sd:{fmt}}"
+
+
+ROWS = (("initial", "Initial stage"), ("refine", "Refinement stage"),
+        ("merged_paper", "Merged, paper 0.2 m / 5 m"), ("merged_searched", "Merged, searched on val"))
+
+
+def seed_summary(by_seed: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """Per test set: per-row bin errors and IoU over seeds, the ratios and the target checks."""
+    out: dict[str, Any] = {"seeds": sorted(by_seed)}
+    for set_name in EVAL_SETS:
+        tests = [by_seed[s]["test"][set_name] for s in sorted(by_seed)]
+        rows = {r: {"bins": [[t[r][f"depth_err_{k}m"] for t in tests] for k in range(1, N_DEPTH_BINS + 1)],
+                    "iou2d": [t[r]["iou2d"] for t in tests]} for r, _ in ROWS}
+        ratios = {}
+        for r in ("refine", "merged_paper", "merged_searched"):
+            ratios[r] = {"far": [_mean_bins(t[r], FAR_BINS) / _mean_bins(t["initial"], FAR_BINS) for t in tests],
+                         "near": [_mean_bins(t[r], NEAR_BINS) / _mean_bins(t["initial"], NEAR_BINS) for t in tests]}
+        mean = {r: [float(np.mean(v)) for v in rows[r]["bins"]] for r, _ in ROWS}
+        sd_init = [_stats(v)[1] for v in rows["initial"]["bins"]]
+        refine_wins = [k for k in FAR_BINS if mean["refine"][k - 1] < mean["initial"][k - 1]]
+        checks: dict[str, Any] = {"refine_better_every_far_bin": len(refine_wins) == len(FAR_BINS),
+                                  "refine_wins": refine_wins}
+        for r in ("merged_paper", "merged_searched"):
+            worse = [k for k in range(1, N_DEPTH_BINS + 1)
+                     if mean[r][k - 1] - mean["initial"][k - 1] > sd_init[k - 1]]
+            checks[r] = {"far_ratio": _stats(ratios[r]["far"]), "near_ratio": _stats(ratios[r]["near"]),
+                         "far_ok": _stats(ratios[r]["far"])[0] <= 0.75,
+                         "near_ok": _stats(ratios[r]["near"])[0] <= 1.02,
+                         "bins_worse_than_one_sd": worse,
+                         "iou_better": float(np.mean(rows[r]["iou2d"])) > float(np.mean(rows["initial"]["iou2d"]))}
+        out[set_name] = {"rows": rows, "ratios": ratios, "checks": checks}
+    return out
+
+
+def seed_report(by_variant: dict[str, dict[int, dict[str, Any]]]) -> tuple[str, dict[str, Any]]:
+    """The seed study's tables (Markdown) and its summary (for JSON)."""
+    paper = (load_paper_tables() or {}).get("ablation_two_stage_zind")
+    lines = ["<!-- generated by `python benchmarks/farwall.py --report`; do not edit by hand -->", ""]
+    summary: dict[str, Any] = {}
+    for name in SEED_VARIANTS:
+        by_seed = by_variant.get(name, {})
+        if not by_seed:
+            continue
+        sm = seed_summary(by_seed)
+        summary[name] = sm
+        what = next(iter(by_seed.values()))["what"]
+        lines += [f"#### {name}: {what}", "",
+                  f"Training seeds {', '.join(map(str, sm['seeds']))}; mean ± sample std over seeds; "
+                  f"`OMP_NUM_THREADS=1 python benchmarks/farwall.py --seed {','.join(map(str, sm['seeds']))} "
+                  f"--only {name}`.", ""]
+        for set_name in EVAL_SETS:
+            rows = sm[set_name]["rows"]
+            lines += [f"{set_name} test set (mean depth error, m, by ground-truth depth bin; 2D IoU %):", "",
+                      "| Model | " + " | ".join(str(k) for k in range(1, N_DEPTH_BINS + 1)) + " | 2D IoU (%) |",
+                      "|---|" + "---:|" * (N_DEPTH_BINS + 1)]
+            for r, label in ROWS:
+                lines.append(f"| {label} | " + " | ".join(_pm(v, ".2f") for v in rows[r]["bins"])
+                             + f" | {_pm(rows[r]['iou2d'], '.1f', 100)} |")
+            if paper and set_name == "far":
+                for label, row in paper.items():
+                    lines.append(f"| *paper, ZInD: {label}* | " + " | ".join(f"*{v:.2f}*" for v in row["bins"])
+                                 + " | |")
+            c = sm[set_name]["checks"]
+            lines += ["", "| ratio to the initial stage | far (5–10 m) | near (1–4 m) | bins worse than initial "
+                      "by > 1 seed-std | IoU better |", "|---|---:|---:|---|---|"]
+            for r in ("merged_paper", "merged_searched"):
+                cr = c[r]
+                lines.append(f"| {dict(ROWS)[r]} | {cr['far_ratio'][0]:.2f} ± {cr['far_ratio'][1]:.2f} | "
+                             f"{cr['near_ratio'][0]:.3f} ± {cr['near_ratio'][1]:.3f} | "
+                             f"{', '.join(map(str, cr['bins_worse_than_one_sd'])) or 'none'} | "
+                             f"{'yes' if cr['iou_better'] else 'no'} |")
+            fr = sm[set_name]["ratios"]["refine"]["far"]
+            lines += ["", f"Refinement stage alone: far {_pm(fr, '.2f')} of the initial stage's; better in "
+                      f"far bins {', '.join(map(str, c['refine_wins'])) or 'none'} "
+                      f"({len(c['refine_wins'])}/{len(FAR_BINS)}).", ""]
+    return "\n".join(lines), summary
+
+
+def _splice(path: Path, start: str, end: str, text: str, title: str) -> None:
+    doc = path.read_text() if path.is_file() else f"# {title}\n"
     if start in doc and end in doc:
         doc = doc[: doc.index(start) + len(start)] + "\n" + text + "\n" + doc[doc.index(end):]
     else:
         doc += f"\n{start}\n{text}\n{end}\n"
     path.write_text(doc)
-    print(f"wrote {path} ({len(results)} variants)")
+
+
+def write_report(path: Path, results_doc: Path | None = None) -> None:
+    configure(0)
+    results = {}
+    for name in VARIANTS:
+        p = OUT / "results" / f"{name}.json"
+        if p.is_file():
+            results[name] = json.loads(p.read_text())
+    dpath = OUT / "results" / "_distribution.json"
+    dist = json.loads(dpath.read_text()) if dpath.is_file() else None
+    text = report(results, dist)
+    seeds_text, summary = seed_report(seed_results())
+    _splice(path, "<!-- seeds:start -->", "<!-- seeds:end -->", seeds_text, "Far walls")
+    _splice(path, "<!-- tables:start -->", "<!-- tables:end -->", text, "Far walls")
+    if results_doc is not None:
+        _splice(results_doc, "<!-- farwall:start -->", "<!-- farwall:end -->", seeds_text, "Results")
+    (BASE / "seed_summary.json").parent.mkdir(parents=True, exist_ok=True)
+    (BASE / "seed_summary.json").write_text(json.dumps(summary, indent=1))
+    print(f"wrote {path} ({len(results)} variants, seeds of {', '.join(summary) or 'none'})")
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--only", help="comma-separated variant names (default: all, in order)")
+    ap.add_argument("--only", help="comma-separated variant names (default: all for seed 0, "
+                    f"{','.join(SEED_VARIANTS)} for the others)")
+    ap.add_argument("--seed", default="0", help="comma-separated training seeds (default 0)")
     ap.add_argument("--report", action="store_true", help="only write the tables into docs/farwall.md")
     ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "farwall.md")
+    ap.add_argument("--results-doc", type=Path, default=ROOT / "docs" / "results.md",
+                    help="where the seed study's table goes (between its markers)")
     ap.add_argument("--distribution", action="store_true", help="also count training columns per bin")
     args = ap.parse_args(argv)
     if args.report:
-        write_report(args.doc)
+        write_report(args.doc, args.results_doc)
         return
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     os.chdir(ROOT)
-    _setup_logging(OUT / "farwall.log")
-    ensure_initial()
-    names = args.only.split(",") if args.only else list(VARIANTS)
-    unknown = [n for n in names if n not in VARIANTS]
-    if unknown:
-        raise SystemExit(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
-    if args.distribution:
-        distributions()
-    for name in names:
-        run_variant(name)
-    write_report(args.doc)
+    seeds = [int(x) for x in args.seed.split(",")]
+    for seed in seeds:
+        configure(seed)
+        _setup_logging(OUT / "farwall.log")
+        names = args.only.split(",") if args.only else (list(VARIANTS) if seed == 0 else list(SEED_VARIANTS))
+        unknown = [n for n in names if n not in VARIANTS]
+        if unknown:
+            raise SystemExit(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
+        ensure_initial()
+        if args.distribution:
+            distributions()
+        for name in names:
+            run_variant(name)
+    write_report(args.doc, args.results_doc)
 
 
 if __name__ == "__main__":

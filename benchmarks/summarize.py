@@ -39,8 +39,12 @@ HEADLINES = [
     ("merge_search_iou_policies_per_s", "merge policies scored per second, 2D IoU objective, 1000 panoramas",
      "{:,.0f} /s"),
     ("sweep_overhead_s_per_trial",
-     "sweep overhead per trial (Ray Tune + MLflow, trials' own work removed; before actor reuse)",
-     "{:.1f} s"),
+     "sweep overhead per trial, 4-trial sweep (Ray Tune + MLflow + model registration, trials' own work removed; "
+     "target ≤ 2)", "{:.1f} s"),
+    ("sweep_overhead_fixed_s", "of which fixed per sweep (Ray start/stop, MLflow store, first trial process, "
+     "registering the champion)", "{:.1f} s"),
+    ("sweep_overhead_marginal_s_per_trial", "marginal overhead per extra trial (12- vs 4-trial sweep, same run)",
+     "{:.2f} s"),
     ("ablation_stage_cache_saving", "stage trainings saved by the stage cache on the ablation grid", "{:.0%}"),
     ("predict_folder_panos_per_s", "`u2rle predict` over 23 real 2048×1024 panoramas, both stages + merge + JSON, "
      "ResNet-50 + CPHC, bf16 auto", "{:.3g} /s"),

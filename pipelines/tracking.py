@@ -31,6 +31,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import time
 import urllib.request
 import uuid
@@ -38,7 +39,8 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Tracker", "TrackingOutage", "OutageQueue", "default_tracking_uri", "flatten_params", "is_remote_uri"]
+__all__ = ["Tracker", "TrackingOutage", "OutageQueue", "default_tracking_uri", "flatten_params", "is_remote_uri",
+           "prepare_sqlite_store"]
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +54,72 @@ MAX_PARAM_LEN = 6000
 def default_tracking_uri(root: str | Path = ".") -> str:
     """A local sqlite store: ``sqlite:///<root>/mlflow.db``."""
     return f"sqlite:///{Path(root).resolve() / 'mlflow.db'}"
+
+
+def _schema_cache_dir() -> Path:
+    base = os.environ.get("U2RLE_CACHE_DIR") or os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "u2rle" / "mlflow-schema"
+
+
+def _link_new(src: Path, dst: Path) -> bool:
+    """Copy ``src`` to ``dst`` only if ``dst`` does not exist (atomic: never clobbers a store
+    another process created meanwhile); True when this call created it."""
+    tmp = dst.with_name(f".{dst.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        shutil.copyfile(src, tmp)
+        os.link(tmp, dst)
+        return True
+    except FileExistsError:
+        return False
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def prepare_sqlite_store(tracking_uri: str) -> None:
+    """Create a new local sqlite store from a cached empty one instead of MLflow's migrations.
+
+    A new sqlite store costs MLflow its whole chain of schema migrations (3-8 s here), every
+    sweep with a fresh store pays it. The first creation on a machine builds an empty store
+    with MLflow itself and keeps it in ``~/.cache/u2rle/mlflow-schema/<mlflow version>.db``
+    (``U2RLE_CACHE_DIR``); later new stores are copies of it with the ``Default``
+    experiment's artifact location and times set as MLflow would have set them for this
+    process (``<cwd>/mlruns/0``, now). MLflow verifies the copied schema revision when it
+    opens the store, as for any store. Existing stores, other URIs: nothing is done.
+    """
+    if not tracking_uri.startswith("sqlite:///"):
+        return
+    db = Path(tracking_uri[len("sqlite:///"):])
+    db.parent.mkdir(parents=True, exist_ok=True)
+    if db.exists():
+        return
+    import sqlite3
+
+    import mlflow
+
+    template = _schema_cache_dir() / f"{mlflow.__version__}.db"
+    try:
+        if not template.is_file():
+            from mlflow.tracking import MlflowClient
+
+            template.parent.mkdir(parents=True, exist_ok=True)
+            build = template.with_name(f".build-{uuid.uuid4().hex}.db")
+            try:
+                MlflowClient(tracking_uri=f"sqlite:///{build}").get_experiment("0")  # runs the migrations
+                _link_new(build, template)
+            finally:
+                build.unlink(missing_ok=True)
+        if _link_new(template, db):
+            now = int(time.time() * 1000)
+            con = sqlite3.connect(db)
+            try:
+                with con:
+                    con.execute("UPDATE experiments SET artifact_location = ?, creation_time = ?, "
+                                "last_update_time = ? WHERE experiment_id = 0",
+                                (str(Path.cwd().resolve() / "mlruns" / "0"), now, now))
+            finally:
+                con.close()
+    except (OSError, sqlite3.Error) as exc:  # the cache is an optimisation: MLflow creates the store itself
+        log.debug("tracking: no schema template (%s); MLflow creates %s", exc, db)
 
 
 def is_remote_uri(uri: str) -> bool:
@@ -175,8 +243,7 @@ class Tracker:
         os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
         from mlflow.tracking import MlflowClient
 
-        if tracking_uri.startswith("sqlite:///"):
-            Path(tracking_uri[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
+        prepare_sqlite_store(tracking_uri)
         self.uri = tracking_uri
         self.client = MlflowClient(tracking_uri=tracking_uri)
         exp = self.client.get_experiment_by_name(experiment)

@@ -124,6 +124,8 @@ class TrialConfig:
     only its best trial on test, after selection). ``refine_init``: ``scratch`` (the
     paper) or ``initial`` (ours: the refinement stage starts from this trial's
     initial-stage weights, every tensor the two stages share, ``init_scope: shared``).
+    ``test_data``: the data spec whose test split scores the trial on test (default: the
+    initial stage's ``data``), e.g. the ``far`` profile's rooms for the far-wall sweep.
     ``inject_failure`` (``"initial"``,
     ``"refine"`` or ``"merge"``) raises at that point: for testing fault tolerance.
     """
@@ -136,6 +138,7 @@ class TrialConfig:
     test: bool = False
     inject_failure: str | None = None
     refine_init: str = "scratch"
+    test_data: str | None = None
 
     def __post_init__(self) -> None:
         if self.refine_init not in ("scratch", "initial"):
@@ -156,7 +159,8 @@ class TrialConfig:
         """Both stages' full configs and the merge, as plain data (what the trial runs)."""
         return {"initial": to_dict(self.stage_config("initial")), "refine": to_dict(self.stage_config("refine")),
                 "merge": to_dict(self.merge), "overlays": self.overlays, "test": self.test,
-                "inject_failure": self.inject_failure, "refine_init": self.refine_init}
+                "inject_failure": self.inject_failure, "refine_init": self.refine_init,
+                "test_data": self.test_data}
 
     def validate(self, where: str = "trial") -> TrialConfig:
         self.stage_config("initial", where)
@@ -340,8 +344,8 @@ def run_trial(
     metrics["cache/refine_trained"] = float(ref.trained_here)
     metrics["objective"] = float(rows["merged"][objective.name])
     if config.test:
-        tset = _predictions(cache, init.checkpoint, ref.checkpoint, f"pred-{init.key}-{ref.key}", cfg_init.data,
-                            "test", cfg_init)
+        tset = _predictions(cache, init.checkpoint, ref.checkpoint, f"pred-{init.key}-{ref.key}",
+                            config.test_data or cfg_init.data, "test", cfg_init)
         test_rows = _rows(tset, policy)
         (work / "test_metrics.json").write_text(json.dumps(test_rows, indent=2, default=float))
         artifacts.append(str(work / "test_metrics.json"))
@@ -354,6 +358,7 @@ def run_trial(
     (work / "result.json").write_text(json.dumps({"metrics": metrics, "policy": policy.to_dict(),
                                                   "objective": objective.name,
                                                   "higher_is_better": objective.higher_is_better,
+                                                  "test_data": config.test_data,
                                                   "stages": {"initial": str(init.checkpoint),
                                                              "refine": str(ref.checkpoint)}}, indent=2))
     if report is not None:
@@ -395,7 +400,7 @@ def evaluate_trial(result_dir: str | Path, split: str = "test") -> dict[str, dic
     result_dir = Path(result_dir)
     res = json.loads((result_dir / "result.json").read_text())
     cfg = from_dict(TrainConfig, load_yaml(result_dir / "initial.yaml"), str(result_dir / "initial.yaml"))
-    spec = cfg.data
+    spec = res.get("test_data") or cfg.data if split == "test" else cfg.data
     cache = StageCache(Path(res["stages"]["initial"]).parent.parent.parent)
     pset = cached_predictions(res["stages"]["initial"], res["stages"]["refine"], spec, split,
                               cache.root / "predictions", width=cfg.width, batch_size=cfg.optim.batch_size,

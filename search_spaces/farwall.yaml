@@ -1,5 +1,5 @@
 description: >
-  The far-wall sweep (issue 11), sized for 2 CPU cores (about 10 minutes a trial): ResNet-18
+  The far-wall sweep (issue 11), sized for 2 CPU cores (one initial stage, then about 7 minutes a trial): ResNet-18
   + CPHC at 128x256 on 300 synthetic rooms, searching the refinement stage's nu, the corner
   weight lambda, the outward stretch range and the merge thresholds. Fixed settings are the
   far-wall study's best variant (docs/farwall.md, "combo"): the refinement stage trains on
@@ -8,8 +8,9 @@ description: >
   too, so the merge search and the refinement checkpoint see distant walls. The study's
   other winning option, warm-starting the refinement stage from the trial's initial stage
   (refine_init: initial, ours), is set too.
-  Score the best trial on the far profile's test split with
-  u2rle evaluate --data "synthetic:n=100,seed=11,profile=far,val_size=40,test_size=100".
+  The corner weight lambda is searched for the refinement stage only, so every trial shares
+  one initial stage (the stage cache trains it once). The best trial, chosen on validation,
+  is scored on the far profile's test split (test_data), logged to the parent run as test/*.
 trial:
   shared:
     data: "synthetic:n=300,seed=0,val_size=40,test_size=100"
@@ -27,10 +28,11 @@ trial:
     select_metric: far_depth_err
   merge: {objective: depth_err_mean}
   refine_init: initial
+  test_data: "synthetic:n=100,seed=11,profile=far,val_size=40,test_size=100"
   overlays: 1
 space:
   refine.loss.nu: {loguniform: [1.0, 10.0]}
-  shared.loss.lam: {loguniform: [3.0, 30.0]}
+  refine.loss.lam: {loguniform: [3.0, 30.0]}
   refine.augment.stretch_max: {uniform: [1.0, 3.0]}
   merge.u_threshold: {uniform: [0.0, 0.8]}
   merge.distance_threshold: {uniform: [0.0, 8.0]}

@@ -476,3 +476,42 @@ def test_checkpoint_of_the_former_cphc_name_loads_as_cphc_attn(tmp_path) -> None
     new = _model("resnet18", "cphc", "refine")
     torch.save({"state_dict": new.state_dict(), "model_config": dataclasses.asdict(new.config)}, tmp_path / "new.pt")
     assert isinstance(model_from_checkpoint(tmp_path / "new.pt")[0].compression, CPHC)
+
+
+def test_fold_batchnorm_keeps_the_function_and_removes_every_bn():
+    import copy
+
+    from u2rle.model.fuse import fold_batchnorm
+
+    torch.manual_seed(0)
+    m = build_model(ModelConfig(stage="initial", backbone="resnet18", compression="cphc", rnn_hidden=16)).eval()
+    for mod in m.modules():  # non-trivial statistics, so a wrong fold shows
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.normal_(0, 0.2)
+            mod.running_var.uniform_(0.5, 2.0)
+            mod.weight.data.uniform_(0.5, 1.5)
+            mod.bias.data.normal_(0, 0.2)
+    n_bn = sum(isinstance(x, torch.nn.BatchNorm2d) for x in m.modules())
+    folded = copy.deepcopy(m)
+    assert fold_batchnorm(folded) == n_bn  # ResNet-18: 20, CPHC: 4
+    assert not any(isinstance(x, torch.nn.BatchNorm2d) for x in folded.modules())
+    x = torch.rand(2, 3, 64, 128)
+    with torch.no_grad():
+        ref, got = m(x), folded(x)
+    for k in ref:
+        assert torch.allclose(ref[k], got[k], atol=1e-5, rtol=1e-5), k
+    m.train()
+    with pytest.raises(RuntimeError, match="eval mode"):
+        fold_batchnorm(m)
+
+
+def test_mean_height_is_mean_to_the_bit():
+    from u2rle.model.compression import mean_height
+
+    torch.manual_seed(1)
+    x = torch.randn(2, 16, 32, 48)
+    assert torch.equal(mean_height(x), x.mean(dim=2))  # fp32: the reference reduction itself
+    for dt in (torch.bfloat16, torch.float16):
+        y = x.to(dt).contiguous(memory_format=torch.channels_last)
+        assert mean_height(y).dtype == dt
+        assert torch.equal(mean_height(y), y.mean(dim=2)), dt

@@ -46,6 +46,7 @@ from u2rle.export import check_formats, write_exports
 from u2rle.floorplan import FloorPlan, floor_plan
 from u2rle.inference import forward_images
 from u2rle.merge import MergePolicy, PolicySearchResult, uncertainty_m
+from u2rle.model.fuse import fold_batchnorm
 from u2rle.metrics import MAX_DEPTH_M, estimate_ceiling_height_m, iou_2d
 from u2rle.runtime import resolve_device, resolve_precision
 from u2rle.train import model_from_checkpoint
@@ -144,6 +145,9 @@ class Predictor:
         precision: ``fp32``, ``bf16``, ``fp16`` (CUDA) or ``auto`` (bf16 where the device
             runs it in hardware, see :func:`u2rle.runtime.bf16_support`).
         channels_last: NHWC tensors; ``None`` = on with bf16/fp16, off in fp32.
+
+    In bf16 / fp16 the BatchNorm layers are folded into their convolutions
+    (:func:`u2rle.model.fuse.fold_batchnorm`); fp32 runs the checkpoint's layers as trained.
         always_refine: run the refinement stage even when the policy would merge no
             column of a panorama (by default that forward pass is skipped: same output).
 
@@ -168,10 +172,13 @@ class Predictor:
         self.precision = resolve_precision(precision, self.device)
         self.channels_last = (self.precision != "fp32") if channels_last is None else bool(channels_last)
         self.always_refine = always_refine
-        if self.channels_last:
-            for m in (self.initial, self.refine):
-                if m is not None:
-                    m.to(memory_format=torch.channels_last)
+        for m in (self.initial, self.refine):
+            if m is None:
+                continue
+            if self.precision != "fp32":  # fp32 keeps the reference arithmetic (see u2rle.model.fuse)
+                fold_batchnorm(m.eval())
+            if self.channels_last:
+                m.to(memory_format=torch.channels_last)
 
     @property
     def default_batch_size(self) -> int:

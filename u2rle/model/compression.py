@@ -62,6 +62,19 @@ import torch.nn.functional as F
 from u2rle.model.backbone import WrapConv2d
 
 
+def mean_height(x: torch.Tensor) -> torch.Tensor:
+    """Mean over height, ``(B, C, h, w) -> (B, C, w)``.
+
+    In bf16 / fp16 this is an average pool over the whole height: the same values as
+    ``x.mean(dim=2)`` to the bit (checked in the tests) and ~15x faster on the CPU for
+    channels-last tensors, where PyTorch's reduction kernel is slow. fp32 keeps
+    ``mean`` (the pool sums in another order: last-bit differences).
+    """
+    if x.dtype in (torch.bfloat16, torch.float16):
+        return F.avg_pool2d(x, (x.shape[2], 1)).squeeze(2)
+    return x.mean(dim=2)
+
+
 def resize_width_circular(x: torch.Tensor, out_w: int) -> torch.Tensor:
     """Resize the width of ``(B, C, h, w)`` or ``(B, C, w)`` to ``out_w``, wrapping around.
 
@@ -201,7 +214,7 @@ class CPHCBranch(nn.Module):
 
     def forward(self, x: torch.Tensor, out_w: int) -> torch.Tensor:
         y = self.reduce(x)  # (B, out_c, h, w)
-        y = y.mean(dim=2)  # (B, out_c, w): pooling over height, channel by channel
+        y = mean_height(y)  # (B, out_c, w): pooling over height, channel by channel
         return resize_width_circular(y, out_w)  # (B, out_c, S)
 
 
