@@ -171,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("case", choices=["overhead", "cache_saving"])
     ap.add_argument("--trials", type=int, default=4)
-    ap.add_argument("--marginal", type=int, default=0, help="also run a sweep of this many trials (fixed vs marginal cost)")
+    ap.add_argument("--marginal", type=int, default=0,
+                    help="also run a sweep of this many trials (fixed vs marginal cost)")
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)

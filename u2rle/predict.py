@@ -46,8 +46,8 @@ from u2rle.export import check_formats, write_exports
 from u2rle.floorplan import FloorPlan, floor_plan
 from u2rle.inference import forward_images
 from u2rle.merge import MergePolicy, PolicySearchResult, uncertainty_m
-from u2rle.model.fuse import fold_batchnorm
 from u2rle.metrics import MAX_DEPTH_M, estimate_ceiling_height_m, iou_2d
+from u2rle.model.fuse import fold_batchnorm
 from u2rle.runtime import resolve_device, resolve_precision
 from u2rle.train import model_from_checkpoint
 
