@@ -490,6 +490,55 @@ def seed_report(by_variant: dict[str, dict[int, dict[str, Any]]]) -> tuple[str, 
     return "\n".join(lines), summary
 
 
+SWEEP_DIR = ROOT / "runs" / "farwall-sweep" / "farwall"
+SWEEP_CMD = ("u2rle sweep --space search_spaces/farwall.yaml --num-samples 6 --num-cpus 1 "
+             "--storage runs/farwall-sweep --name farwall")
+
+
+def sweep_report(sweep_dir: Path) -> str:
+    """The far-wall sweep: every trial's parameters and validation objective, and its best
+    trial (chosen on validation) scored on the far profile's test split."""
+    summary_path = sweep_dir / "summary.json"
+    if not summary_path.is_file():
+        return f"The far-wall sweep has not finished (`{SWEEP_CMD}`; no {summary_path.name} in {sweep_dir})."
+    summary = json.loads(summary_path.read_text())
+    best = summary.get("best_trial_id")
+    lines = [f"`{SWEEP_CMD}` ({summary.get('n_trials')} trials, {summary.get('n_errored')} errored, "
+             f"{summary.get('stage_trainings')} stage trainings, {summary.get('wall_s', 0) / 60:.0f} min); MLflow "
+             f"experiment `{summary.get('experiment')}`, the best trial chosen on validation "
+             f"(`{summary.get('objective', 'depth_err_mean')}` of the merge on far-rich validation rooms).", "",
+             "| trial | nu | lambda | stretch max | u (m) | d (m) | val objective | val far_depth_err |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for d in sorted((sweep_dir / "trials").iterdir()):
+        res_p, par_p = d / "result.json", d / "params.json"
+        if not (res_p.is_file() and par_p.is_file()):
+            continue
+        par, met = json.loads(par_p.read_text()), json.loads(res_p.read_text())["metrics"]
+        mark = " (best)" if d.name == best else ""
+        keys = ("refine.loss.nu", "refine.loss.lam", "refine.augment.stretch_max", "merge.u_threshold",
+                "merge.distance_threshold")
+        cells = [f"{par.get(k, math.nan):.2f}" for k in keys]
+        cells += [f"{met.get('objective', math.nan):.4f}", f"{met.get('val/far_depth_err', math.nan):.3f}"]
+        lines.append(f"| {d.name}{mark} | " + " | ".join(cells) + " |")
+    test_p = sweep_dir / "trials" / str(best) / "test_metrics.json"
+    if best and test_p.is_file():
+        t = json.loads(test_p.read_text())
+        rows = {"Initial stage": t["initial"], "Refinement stage": t["refine"],
+                "Merged, the trial's policy": t["merged"]}
+        if "merged_paper" in t:
+            rows["Merged, paper 0.2 m / 5 m"] = t["merged_paper"]
+        far = _mean_bins(t["merged"], FAR_BINS) / _mean_bins(t["initial"], FAR_BINS)
+        near = _mean_bins(t["merged"], NEAR_BINS) / _mean_bins(t["initial"], NEAR_BINS)
+        wins = [k for k in FAR_BINS if t["refine"][f"depth_err_{k}m"] < t["initial"][f"depth_err_{k}m"]]
+        lines += ["", f"Best trial {best} on the far profile's test split "
+                  "(`synthetic:n=100,seed=11,profile=far,val_size=40,test_size=100`, split test):", "",
+                  paper_table(rows), "",
+                  f"Merged / initial: far (5–10 m) {far:.2f}, near (1–4 m) {near:.3f} (targets ≤ 0.75, ≤ 1.02); "
+                  f"refinement stage better in far bins {', '.join(map(str, wins)) or 'none'} "
+                  f"({len(wins)}/{len(FAR_BINS)})."]
+    return "\n".join(lines)
+
+
 def _splice(path: Path, start: str, end: str, text: str, title: str) -> None:
     doc = path.read_text() if path.is_file() else f"# {title}\n"
     if start in doc and end in doc:
@@ -510,6 +559,7 @@ def write_report(path: Path, results_doc: Path | None = None) -> None:
     dist = json.loads(dpath.read_text()) if dpath.is_file() else None
     text = report(results, dist)
     seeds_text, summary = seed_report(seed_results())
+    seeds_text += "\n### The far-wall sweep\n\n" + sweep_report(SWEEP_DIR) + "\n"
     _splice(path, "<!-- seeds:start -->", "<!-- seeds:end -->", seeds_text, "Far walls")
     _splice(path, "<!-- tables:start -->", "<!-- tables:end -->", text, "Far walls")
     if results_doc is not None:
