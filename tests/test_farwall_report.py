@@ -1,0 +1,62 @@
+"""The far-wall seed study's statistics and target checks, on hand-made results."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def farwall():
+    spec = importlib.util.spec_from_file_location("farwall_bench", ROOT / "benchmarks" / "farwall.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _row(errs, iou, count=10):
+    r = {f"depth_err_{k}m": e for k, e in enumerate(errs, 1)}
+    r.update({f"depth_count_{k}m": count for k in range(1, 11)})
+    r["iou2d"] = iou
+    return r
+
+
+def _result(initial, refine, merged, iou=(0.7, 0.7, 0.72)):
+    t = {"initial": _row(initial, iou[0]), "refine": _row(refine, iou[1]), "merged_paper": _row(merged, iou[2]),
+         "merged_searched": _row(merged, iou[2])}
+    return {"what": "x", "test": {"far": t, "default": t}}
+
+
+def test_seed_summary_ratios_and_checks(farwall):
+    ini = [0.1, 0.1, 0.2, 0.4, 0.5, 0.6, 0.8, 1.0, 1.2, 2.0]
+    # seed 0: refinement stage half the initial error beyond 4 m, merge takes it, near unchanged
+    ref0 = [0.3] * 4 + [e / 2 for e in ini[4:]]
+    mer0 = ini[:4] + ref0[4:]
+    # seed 1: the merge is 0.8x far, and 1.05x near
+    mer1 = [e * 1.05 for e in ini[:4]] + [e * 0.8 for e in ini[4:]]
+    ref1 = [0.3] * 4 + [e * 0.8 for e in ini[4:]]
+    sm = farwall.seed_summary({0: _result(ini, ref0, mer0), 1: _result(ini, ref1, mer1)})
+    c = sm["far"]["checks"]["merged_paper"]
+    assert sm["seeds"] == [0, 1]
+    assert c["far_ratio"][0] == pytest.approx((0.5 + 0.8) / 2)
+    assert c["far_ratio"][1] == pytest.approx(math.sqrt(((0.5 - 0.65) ** 2 + (0.8 - 0.65) ** 2) / 1))
+    assert c["near_ratio"][0] == pytest.approx((1.0 + 1.05) / 2)
+    assert c["far_ok"] is True and c["near_ok"] is False  # 0.65 <= 0.75, 1.025 > 1.02
+    # the initial stage has no spread over seeds (std 0): any mean loss counts as worse
+    assert c["bins_worse_than_one_sd"] == [1, 2, 3, 4]
+    assert sm["far"]["checks"]["refine_better_every_far_bin"] is True
+    assert c["iou_better"] is True
+
+
+def test_seed_summary_sees_a_refinement_stage_that_loses_a_bin(farwall):
+    ini = [0.1] * 4 + [0.5, 0.6, 0.8, 1.0, 1.2, 2.0]
+    ref = [0.3] * 4 + [0.4, 0.5, 0.9, 0.9, 1.0, 1.5]  # worse in bin 7
+    sm = farwall.seed_summary({0: _result(ini, ref, ini, iou=(0.7, 0.7, 0.69))})
+    ch = sm["far"]["checks"]
+    assert ch["refine_wins"] == [5, 6, 8, 9, 10] and ch["refine_better_every_far_bin"] is False
+    assert ch["merged_paper"]["iou_better"] is False and ch["merged_paper"]["far_ratio"] == (1.0, 0.0)
