@@ -74,19 +74,27 @@ INITIAL_CKPT = OUT / "stages" / "initial" / "best.pt"
 VARIANTS: dict[str, tuple[list[str], str]] = {}
 
 
-def _refine(*extra: str, data: str = TRAIN_DATA, epochs: int = EPOCHS, val: str = DEFAULT_VAL) -> list[str]:
+WIDTH = 256
+REFINE_EPOCHS = EPOCHS
+
+
+def _refine(*extra: str, data: str = TRAIN_DATA, epochs: int | None = None, val: str = DEFAULT_VAL) -> list[str]:
     """Refinement overrides; validation is the default profile's val rooms unless ``val``."""
-    return [*SHARED, "stage=refine", f'data="{data}"', f'val_data="{val}"', f"optim.epochs={epochs}", *extra]
+    return [*SHARED, "stage=refine", f'data="{data}"', f'val_data="{val}"',
+            f"optim.epochs={REFINE_EPOCHS if epochs is None else epochs}", *extra]
 
 
-def configure(seed: int) -> None:
-    """Point the study at one training seed: its folder, stage configs and variants."""
-    global SEED, OUT, SHARED, INITIAL, INITIAL_CKPT, VARIANTS
-    SEED = seed
-    OUT = BASE / f"seed{seed}"
-    SHARED = ["width=256", "model.backbone=resnet18", "model.compression=cphc", "model.rnn_hidden=64",
+def configure(seed: int, width: int = 256, initial_epochs: int = INITIAL_EPOCHS, epochs: int = EPOCHS) -> None:
+    """Point the study at one training seed (and resolution, epochs): its folder, stage
+    configs and variants. The default setting lives in ``seed<S>``, others in
+    ``w<W>-i<E1>-r<E2>-seed<S>``."""
+    global SEED, OUT, SHARED, INITIAL, INITIAL_CKPT, VARIANTS, WIDTH, REFINE_EPOCHS
+    SEED, WIDTH, REFINE_EPOCHS = seed, width, epochs
+    default = (width, initial_epochs, epochs) == (256, INITIAL_EPOCHS, EPOCHS)
+    OUT = BASE / (f"seed{seed}" if default else f"w{width}-i{initial_epochs}-r{epochs}-seed{seed}")
+    SHARED = [f"width={width}", "model.backbone=resnet18", "model.compression=cphc", "model.rnn_hidden=64",
               "model.rnn_layers=1", "optim.batch_size=8", "optim.lr=0.0005", "workers=0", f"seed={seed}"]
-    INITIAL = [*SHARED, "stage=initial", f'data="{TRAIN_DATA}"', f"optim.epochs={INITIAL_EPOCHS}",
+    INITIAL = [*SHARED, "stage=initial", f'data="{TRAIN_DATA}"', f"optim.epochs={initial_epochs}",
                "optim.schedule=cosine"]
     INITIAL_CKPT = OUT / "stages" / "initial" / "best.pt"
     warm = (f'init_checkpoint="{INITIAL_CKPT}"', "init_scope=shared")
@@ -106,7 +114,7 @@ def configure(seed: int) -> None:
                        "checkpoint chosen on far-wall validation error (far val set)"),
         "plain": (_refine("loss.distance_aware=false"), "paper ablation: plain L1 floor, no depth term"),
         "stretch1": (_refine("augment.stretch_max=1.0"), "no outward stretch (k = 1)"),
-        "long_cosine": (_refine("optim.schedule=cosine", epochs=2 * EPOCHS), "twice the epochs, cosine"),
+        "long_cosine": (_refine("optim.schedule=cosine", epochs=2 * epochs), "twice the epochs, cosine"),
     }
 
 
@@ -260,7 +268,10 @@ def run_variant(name: str) -> dict[str, Any]:
         "best": hist["best"], "history": hist["epochs"],
         "curve": json.loads(curve_path.read_text()) if curve_path.is_file() else [],
         "test": evaluate_run(ckpt), "train_set": train_set_error(ckpt), "bias": signed_bias(ckpt),
-        "seed": SEED, "command": f"OMP_NUM_THREADS=1 python benchmarks/farwall.py --seed {SEED} --only {name}",
+        "seed": SEED, "width": WIDTH, "command": "OMP_NUM_THREADS=1 python benchmarks/farwall.py "
+        + ("" if OUT.name.startswith("seed") else
+           f"--width {WIDTH} --initial-epochs {INITIAL[-2].split('=')[1]} --epochs {REFINE_EPOCHS} ")
+        + f"--seed {SEED} --only {name}",
     }
     result_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = result_path.with_suffix(".tmp")
@@ -490,6 +501,39 @@ def seed_report(by_variant: dict[str, dict[int, dict[str, Any]]]) -> tuple[str, 
     return "\n".join(lines), summary
 
 
+def resolution_report() -> str:
+    """Runs at other resolutions / epochs (``--width``): far test set, beside the same seed
+    and variant in the default setting (128x256)."""
+    lines: list[str] = []
+    for d in sorted(BASE.glob("w*-seed*/results")):
+        for p in sorted(d.glob("*.json")):
+            if p.name.startswith("_"):
+                continue
+            res = json.loads(p.read_text())
+            base_p = BASE / f"seed{res['seed']}" / "results" / p.name
+            ref = json.loads(base_p.read_text()) if base_p.is_file() else None
+            w = res["width"]
+            lines += [f"#### {p.stem} at {w // 2}x{w} ({d.parent.name}), seed {res['seed']}", "",
+                      f"`{res['command']}`; trained in {res['train_s'] / 60:.0f} min "
+                      f"(refinement stage; best epoch {res['best'].get('epoch')}).", ""]
+            for set_name in EVAL_SETS:
+                t = res["test"][set_name]
+                rows = {f"Initial stage, {w // 2}x{w}": t["initial"], f"Refinement stage, {w // 2}x{w}": t["refine"],
+                        f"Merged, paper 0.2 m / 5 m, {w // 2}x{w}": t["merged_paper"]}
+                if ref is not None:
+                    r = ref["test"][set_name]
+                    rows.update({"Initial stage, 128x256 (same seed)": r["initial"],
+                                 "Refinement stage, 128x256": r["refine"],
+                                 "Merged, paper 0.2 m / 5 m, 128x256": r["merged_paper"]})
+                far = _mean_bins(t["merged_paper"], FAR_BINS) / _mean_bins(t["initial"], FAR_BINS)
+                near = _mean_bins(t["merged_paper"], NEAR_BINS) / _mean_bins(t["initial"], NEAR_BINS)
+                wins = [k for k in FAR_BINS if t["refine"][f"depth_err_{k}m"] < t["initial"][f"depth_err_{k}m"]]
+                lines += [f"{set_name} test set:", "", paper_table(rows), "",
+                          f"At {w // 2}x{w}: merged / initial far {far:.2f}, near {near:.3f}; refinement stage "
+                          f"better in far bins {', '.join(map(str, wins)) or 'none'}.", ""]
+    return "\n".join(lines) if lines else "No run at another resolution yet (`--width 1024`)."
+
+
 SWEEP_DIR = ROOT / "runs" / "farwall-sweep" / "farwall"
 SWEEP_CMD = ("u2rle sweep --space search_spaces/farwall.yaml --num-samples 6 --num-cpus 1 "
              "--storage runs/farwall-sweep --name farwall")
@@ -560,6 +604,7 @@ def write_report(path: Path, results_doc: Path | None = None) -> None:
     text = report(results, dist)
     seeds_text, summary = seed_report(seed_results())
     seeds_text += "\n### The far-wall sweep\n\n" + sweep_report(SWEEP_DIR) + "\n"
+    seeds_text += "\n### Resolution\n\n" + resolution_report() + "\n"
     _splice(path, "<!-- seeds:start -->", "<!-- seeds:end -->", seeds_text, "Far walls")
     _splice(path, "<!-- tables:start -->", "<!-- tables:end -->", text, "Far walls")
     if results_doc is not None:
@@ -574,6 +619,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--only", help="comma-separated variant names (default: all for seed 0, "
                     f"{','.join(SEED_VARIANTS)} for the others)")
     ap.add_argument("--seed", default="0", help="comma-separated training seeds (default 0)")
+    ap.add_argument("--width", type=int, default=256, help="panorama width (256: 128x256, 1024: 512x1024)")
+    ap.add_argument("--initial-epochs", type=int, default=INITIAL_EPOCHS)
+    ap.add_argument("--epochs", type=int, default=EPOCHS, help="refinement epochs")
     ap.add_argument("--report", action="store_true", help="only write the tables into docs/farwall.md")
     ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "farwall.md")
     ap.add_argument("--results-doc", type=Path, default=ROOT / "docs" / "results.md",
@@ -587,7 +635,7 @@ def main(argv: list[str] | None = None) -> None:
     os.chdir(ROOT)
     seeds = [int(x) for x in args.seed.split(",")]
     for seed in seeds:
-        configure(seed)
+        configure(seed, args.width, args.initial_epochs, args.epochs)
         _setup_logging(OUT / "farwall.log")
         names = args.only.split(",") if args.only else (list(VARIANTS) if seed == 0 else list(SEED_VARIANTS))
         unknown = [n for n in names if n not in VARIANTS]
