@@ -601,10 +601,11 @@ def write_report(path: Path, results_doc: Path | None = None) -> None:
             results[name] = json.loads(p.read_text())
     dpath = OUT / "results" / "_distribution.json"
     dist = json.loads(dpath.read_text()) if dpath.is_file() else None
-    text = report(results, dist)
+    text = report(results, dist).replace(f"{ROOT}/", "")  # paths relative to the repository
     seeds_text, summary = seed_report(seed_results())
     seeds_text += "\n### The far-wall sweep\n\n" + sweep_report(SWEEP_DIR) + "\n"
     seeds_text += "\n### Resolution\n\n" + resolution_report() + "\n"
+    seeds_text = seeds_text.replace(f"{ROOT}/", "")
     _splice(path, "<!-- seeds:start -->", "<!-- seeds:end -->", seeds_text, "Far walls")
     _splice(path, "<!-- tables:start -->", "<!-- tables:end -->", text, "Far walls")
     if results_doc is not None:
