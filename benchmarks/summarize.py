@@ -30,8 +30,8 @@ HEADLINES = [
     ("train_peak_rss_gb/hcm", "training peak memory, ResNet-50 + HCM, same setting", "{:.2f} GB"),
     ("synthetic_render_panos_per_s", "synthetic panoramas rendered per second, 512×1024, one core (target 50)",
      "{:.0f} /s"),
-    ("synthetic_render_real_appearance_panos_per_s", "the same with real appearance and home clutter (load average "
-     "≈ 3; 21.9 /s without, same session)", "{:.0f} /s"),
+    ("synthetic_render_real_appearance_panos_per_s", "the same with real appearance and home clutter (target 50; "
+     "same session as the row above)", "{:.0f} /s"),
     ("loader_vs_step_ratio/ablation", "data loader rate / training consumption rate (128×256, ResNet-18, batch 8)",
      "{:.1f}×"),
     ("merge_search_policies_per_s",
@@ -41,7 +41,7 @@ HEADLINES = [
     ("sweep_overhead_s_per_trial",
      "sweep overhead per trial, 4-trial sweep (Ray Tune + MLflow + model registration, trials' own work removed; "
      "target ≤ 2)", "{:.1f} s"),
-    ("sweep_overhead_fixed_s", "of which fixed per sweep (Ray start/stop, MLflow store, first trial process, "
+    ("sweep_overhead_fixed_s", "fixed overhead per sweep, same run (Ray start/stop, MLflow store, first trial process, "
      "registering the champion)", "{:.1f} s"),
     ("sweep_overhead_marginal_s_per_trial", "marginal overhead per extra trial (12- vs 4-trial sweep, same run)",
      "{:.2f} s"),
@@ -51,8 +51,8 @@ HEADLINES = [
     ("horizonnet_folder_panos_per_s", "HorizonNet's inference.py on the same panoramas, same run (ResNet-50 + LSTM, "
      "fp32, with its post-processing)", "{:.3g} /s"),
     ("horizonnet_folder_panos_per_s/network_only", "HorizonNet, network pass only, same run", "{:.3g} /s"),
-    ("predict_vs_horizonnet_ratio", "`u2rle predict` / HorizonNet inference.py panoramas per second (target ≥ 2; "
-     "measured at load average 13–22)", "{:.2f}×"),
+    ("predict_vs_horizonnet_ratio", "`u2rle predict` / HorizonNet inference.py panoramas per second, same run "
+     "(target ≥ 2)", "{:.2f}×"),
     ("model_cost/gmac/resnet50-cphc-initial",
      "ResNet-50 + paper CPHC, one stage at 512×1024 (HCM: 71.5)",
      "{:.1f} GMAC"),
