@@ -123,12 +123,23 @@ def case_overhead(args) -> list[dict]:
     fixed cost per sweep and a marginal cost per trial from a second, longer sweep run
     right after: ``marginal = (overhead(K2) - overhead(K)) / (K2 - K)``."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    from pipelines.tracking import prepare_sqlite_store
+
+    # A machine's first sqlite store builds the cached empty schema (MLflow's migrations,
+    # ~3 s) once; later stores are copies. Build it outside the timed sweeps (recorded).
+    with tempfile.TemporaryDirectory(prefix="u2rle-bench-") as tmp:
+        t0 = time.perf_counter()
+        prepare_sqlite_store(f"sqlite:///{tmp}/warm.db")
+        store_s = time.perf_counter() - t0
     wall, own, profile = _one_sweep(args.trials)
     k = len(own)
     cfg = {"trials": k, "concurrency": 1, "tracking": "sqlite (driver-side MLflow)", "searcher": "grid",
            "includes": "ray.init/shutdown, Tune scheduling, trial processes, MLflow parent+child runs, artifacts, "
                        "registering the best trial's model",
-           "sweep_wall_s": wall, "trials_own_s": sum(own)}
+           "sweep_wall_s": wall, "trials_own_s": sum(own),
+           "store_before_timing_s": store_s,
+           "store_note": "the first new store on a machine also builds the cached empty MLflow schema "
+                         "(once, ~3 s); store_before_timing_s is that step in this run"}
     recs = [record("sweep_overhead_s_per_trial", (wall - sum(own)) / k, "s", cfg, profile=profile),
             record("sweep_wall_s", wall, "s", cfg)]
     if args.marginal:
