@@ -75,6 +75,7 @@ VARIANTS: dict[str, tuple[list[str], str]] = {}
 
 
 WIDTH = 256
+INITIAL_RUN_EPOCHS = INITIAL_EPOCHS
 REFINE_EPOCHS = EPOCHS
 
 
@@ -88,8 +89,8 @@ def configure(seed: int, width: int = 256, initial_epochs: int = INITIAL_EPOCHS,
     """Point the study at one training seed (and resolution, epochs): its folder, stage
     configs and variants. The default setting lives in ``seed<S>``, others in
     ``w<W>-i<E1>-r<E2>-seed<S>``."""
-    global SEED, OUT, SHARED, INITIAL, INITIAL_CKPT, VARIANTS, WIDTH, REFINE_EPOCHS
-    SEED, WIDTH, REFINE_EPOCHS = seed, width, epochs
+    global SEED, OUT, SHARED, INITIAL, INITIAL_CKPT, VARIANTS, WIDTH, INITIAL_RUN_EPOCHS, REFINE_EPOCHS
+    SEED, WIDTH, INITIAL_RUN_EPOCHS, REFINE_EPOCHS = seed, width, initial_epochs, epochs
     default = (width, initial_epochs, epochs) == (256, INITIAL_EPOCHS, EPOCHS)
     OUT = BASE / (f"seed{seed}" if default else f"w{width}-i{initial_epochs}-r{epochs}-seed{seed}")
     SHARED = [f"width={width}", "model.backbone=resnet18", "model.compression=cphc", "model.rnn_hidden=64",
@@ -270,7 +271,7 @@ def run_variant(name: str) -> dict[str, Any]:
         "test": evaluate_run(ckpt), "train_set": train_set_error(ckpt), "bias": signed_bias(ckpt),
         "seed": SEED, "width": WIDTH, "command": "OMP_NUM_THREADS=1 python benchmarks/farwall.py "
         + ("" if OUT.name.startswith("seed") else
-           f"--width {WIDTH} --initial-epochs {INITIAL[-2].split('=')[1]} --epochs {REFINE_EPOCHS} ")
+           f"--width {WIDTH} --initial-epochs {INITIAL_RUN_EPOCHS} --epochs {REFINE_EPOCHS} ")
         + f"--seed {SEED} --only {name}",
     }
     result_path.parent.mkdir(parents=True, exist_ok=True)

@@ -400,7 +400,7 @@ def evaluate_trial(result_dir: str | Path, split: str = "test") -> dict[str, dic
     result_dir = Path(result_dir)
     res = json.loads((result_dir / "result.json").read_text())
     cfg = from_dict(TrainConfig, load_yaml(result_dir / "initial.yaml"), str(result_dir / "initial.yaml"))
-    spec = res.get("test_data") or cfg.data if split == "test" else cfg.data
+    spec = (res.get("test_data") or cfg.data) if split == "test" else cfg.data
     cache = StageCache(Path(res["stages"]["initial"]).parent.parent.parent)
     pset = cached_predictions(res["stages"]["initial"], res["stages"]["refine"], spec, split,
                               cache.root / "predictions", width=cfg.width, batch_size=cfg.optim.batch_size,

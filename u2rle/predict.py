@@ -145,11 +145,11 @@ class Predictor:
         precision: ``fp32``, ``bf16``, ``fp16`` (CUDA) or ``auto`` (bf16 where the device
             runs it in hardware, see :func:`u2rle.runtime.bf16_support`).
         channels_last: NHWC tensors; ``None`` = on with bf16/fp16, off in fp32.
+        always_refine: run the refinement stage even when the policy would merge no
+            column of a panorama (by default that forward pass is skipped: same output).
 
     In bf16 / fp16 the BatchNorm layers are folded into their convolutions
     (:func:`u2rle.model.fuse.fold_batchnorm`); fp32 runs the checkpoint's layers as trained.
-        always_refine: run the refinement stage even when the policy would merge no
-            column of a panorama (by default that forward pass is skipped: same output).
 
     In fp32 a batch goes through the network one panorama at a time: oneDNN's batched
     kernels change the last bits of a result (~2e-7 rad here) and the JSON writes six

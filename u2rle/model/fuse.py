@@ -58,6 +58,5 @@ def fold_batchnorm(model: nn.Module) -> int:
                 if isinstance(layers[i], nn.Conv2d) and isinstance(layers[i + 1], nn.BatchNorm2d):
                     module[i] = _fold(layers[i], layers[i + 1])
                     module[i + 1] = nn.Identity()
-                    layers = list(module)
                     n += 1
     return n
