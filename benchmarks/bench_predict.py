@@ -103,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
+    from u2rle.model.fuse import FusedConv2d
     from u2rle.predict import Predictor, collect_images, predict_files
     from u2rle.runtime import bf16_support
 
@@ -160,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
            "u2rle": {"model": "ResNet-50 + CPHC, both stages on every panorama (always_refine)",
                      "input": f"{args.width // 2}x{args.width}", "precision": predictor.precision,
                      "channels_last": predictor.channels_last, "bf16_support": bf16_support(device),
+                     "fused_convolutions": sum(isinstance(m, FusedConv2d) for m in predictor.initial.modules()),
                      "batch_size": predictor.default_batch_size, "decode": "2 background threads",
                      "outputs": "JSON (overlays off)", "torch": torch.__version__},
            "horizonnet": {"model": "ResNet-50 + LSTM (use_rnn)", "input": "512x1024", "precision": "fp32",

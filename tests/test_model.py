@@ -505,6 +505,54 @@ def test_fold_batchnorm_keeps_the_function_and_removes_every_bn():
         fold_batchnorm(m)
 
 
+@pytest.mark.parametrize("compression", ["cphc", "hcm"])
+def test_fuse_pointwise_is_the_folded_model(compression):
+    import copy
+
+    from u2rle.model.fuse import FusedConv2d, fold_batchnorm, fuse_pointwise, pointwise_fusion_available
+
+    if not pointwise_fusion_available():
+        pytest.skip("torch without oneDNN")
+    torch.manual_seed(0)
+    m = build_model(ModelConfig(stage="initial", backbone="resnet18", compression=compression, rnn_hidden=16)).eval()
+    for mod in m.modules():
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.normal_(0, 0.2)
+            mod.running_var.uniform_(0.5, 2.0)
+            mod.bias.data.normal_(0, 0.2)
+    n_folded = fold_batchnorm(m)
+    x = torch.rand(2, 3, 64, 128)
+    # fp32 post-ops: the same function as the folded layers (padding, wrap, stride, residual)
+    f32 = copy.deepcopy(m)
+    assert fuse_pointwise(f32, torch.float32) == n_folded  # every folded conv is followed by a ReLU or the add
+    assert not any(type(x) is torch.nn.ReLU for x in f32.encoder.modules())
+    assert sum(isinstance(x, FusedConv2d) for x in f32.modules()) == n_folded
+    with torch.no_grad():
+        ref, got = m(x), f32(x)
+        feats = f32.encoder(x)
+        rolled = f32.encoder(torch.roll(x, 32, dims=-1))  # the wrap-around padding survives fusion
+    for k in ref:
+        assert torch.allclose(ref[k], got[k], atol=1e-4, rtol=1e-4), k
+    for f, r in zip(feats, rolled, strict=True):
+        shift = 32 * f.shape[-1] // x.shape[-1]
+        assert torch.allclose(torch.roll(f, shift, dims=-1), r, atol=1e-4)
+    with torch.no_grad():  # a used model (its weights reordered for oneDNN) still copies, and a batch of 1 runs
+        assert torch.allclose(copy.deepcopy(f32)(x[:1])["floor"], ref["floor"][:1], atol=1e-4)
+    # bf16: within bf16 rounding of the autocast forward, channels-last or not
+    b16 = copy.deepcopy(m)
+    fuse_pointwise(b16, torch.bfloat16)
+    for cl in (False, True):
+        xi = x.contiguous(memory_format=torch.channels_last) if cl else x
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            want, have = m(xi), b16(xi)
+        for k in want:
+            err = (want[k].float() - have[k].float()).abs().max().item()
+            assert err < 0.05 * (1 + want[k].float().abs().max().item()), (k, cl, err)
+    m.train()
+    with pytest.raises(RuntimeError, match="eval mode"):
+        fuse_pointwise(m)
+
+
 def test_mean_height_is_mean_to_the_bit():
     from u2rle.model.compression import mean_height
 

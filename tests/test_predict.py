@@ -192,3 +192,24 @@ def test_auto_precision_follows_the_hardware(monkeypatch):
     assert runtime.resolve_precision("fp32", cpu) == "fp32"
     with pytest.raises(ValueError, match="precision"):
         runtime.resolve_precision("int8", cpu)
+
+
+def test_bf16_predictor_fuses_and_stays_near_fp32(checkpoints, zind_root):
+    """bf16 on the CPU: BN folded, ReLU/add fused into the convolutions; the boundaries stay
+    within bf16 rounding of the fp32 model's on a real panorama."""
+    from u2rle.data.sample import read_panorama
+    from u2rle.model.fuse import FusedConv2d, pointwise_fusion_available
+    from u2rle.predict import Predictor
+
+    image = read_panorama(next((zind_root / "000" / "panos").glob("*.jpg")))
+    ref = Predictor(checkpoints["initial"], checkpoints["refine"], precision="fp32", always_refine=True)
+    fast = Predictor(checkpoints["initial"], checkpoints["refine"], precision="bf16", channels_last=True,
+                     always_refine=True)
+    n_fused = sum(isinstance(m, FusedConv2d) for m in fast.initial.modules())
+    assert n_fused == (24 if pointwise_fusion_available() else 0)  # ResNet-18: 20, CPHC: 4
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.initial.modules())
+    a, b = ref.predict_image(image), fast.predict_image(image)
+    for key in ("floor_lat", "ceil_lat"):
+        err = np.abs(getattr(a, key) - getattr(b, key))
+        assert err.max() < 5e-3, (key, err.max())  # ~0.3 degree (bf16: 8 bits of mantissa; ~1e-3 here)
+    assert np.isfinite(b.depth_m).all()

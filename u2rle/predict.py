@@ -47,7 +47,7 @@ from u2rle.floorplan import FloorPlan, floor_plan
 from u2rle.inference import forward_images
 from u2rle.merge import MergePolicy, PolicySearchResult, uncertainty_m
 from u2rle.metrics import MAX_DEPTH_M, estimate_ceiling_height_m, iou_2d
-from u2rle.model.fuse import fold_batchnorm
+from u2rle.model.fuse import fold_batchnorm, fuse_pointwise, pointwise_fusion_available
 from u2rle.runtime import resolve_device, resolve_precision
 from u2rle.train import model_from_checkpoint
 
@@ -149,7 +149,9 @@ class Predictor:
             column of a panorama (by default that forward pass is skipped: same output).
 
     In bf16 / fp16 the BatchNorm layers are folded into their convolutions
-    (:func:`u2rle.model.fuse.fold_batchnorm`); fp32 runs the checkpoint's layers as trained.
+    (:func:`u2rle.model.fuse.fold_batchnorm`), and in bf16 channels-last on the CPU each
+    convolution then carries its ReLU and residual add as oneDNN post-ops
+    (:func:`u2rle.model.fuse.fuse_pointwise`); fp32 runs the checkpoint's layers as trained.
 
     In fp32 a batch goes through the network one panorama at a time: oneDNN's batched
     kernels change the last bits of a result (~2e-7 rad here) and the JSON writes six
@@ -177,6 +179,8 @@ class Predictor:
                 continue
             if self.precision != "fp32":  # fp32 keeps the reference arithmetic (see u2rle.model.fuse)
                 fold_batchnorm(m.eval())
+                if self.precision == "bf16" and self.channels_last and pointwise_fusion_available(self.device):
+                    fuse_pointwise(m, torch.bfloat16)
             if self.channels_last:
                 m.to(memory_format=torch.channels_last)
 
