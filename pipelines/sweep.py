@@ -29,6 +29,7 @@ import os
 import shutil
 import signal
 import socket
+import threading
 import time
 import uuid
 import weakref
@@ -654,6 +655,16 @@ def _init_ray(address: str | None, num_cpus: int | None, verbose: int = 1) -> bo
     return True
 
 
+def _shutdown_ray_in_background() -> threading.Thread:
+    """``ray.shutdown()`` in a thread (join it before returning): stopping the local Ray
+    processes (~1.2 s) overlaps the champion's registration (~2.5 s)."""
+    import ray
+
+    t = threading.Thread(target=ray.shutdown, name="u2rle-ray-shutdown", daemon=True)
+    t.start()
+    return t
+
+
 # --------------------------------------------------------------------------------------
 # Console and experiment-state settings
 # --------------------------------------------------------------------------------------
@@ -776,6 +787,7 @@ def run_sweep(
     started_ray = _init_ray(address, num_cpus, verbose)
     stop = _StopSignals().__enter__()
     parent_id, tracker = None, None
+    ray_stopping: threading.Thread | None = None
     try:
         if address:
             problems = check_cluster_reach(loc if loc.is_remote else storage, tracking_uri)
@@ -861,6 +873,8 @@ def run_sweep(
             tracker.log_artifacts(parent_id, [trial_dir / "merge_search.json", trial_dir / "policy_search.json",
                                               trial_dir / "policy_heatmap.png",
                                               trial_dir / "depth_error.png", trial_dir / "table.md"], "best_trial")
+        if started_ray:  # nothing below needs Ray: stop it while the champion is registered
+            ray_stopping = _shutdown_ray_in_background()
         model_uri = None
         if best_trial_id and register_model and not trial_fn:  # the best trial as a model, alias champion
             from pipelines.model_registry import register_sweep_best
@@ -902,7 +916,9 @@ def run_sweep(
             raise
     finally:
         stop.__exit__(None, None, None)
-        if started_ray:
+        if ray_stopping is not None:
+            ray_stopping.join()
+        elif started_ray:
             ray.shutdown()
 
 
