@@ -95,11 +95,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ft-name", default="finetune",
                     help="name of the fine-tune arm (a second fine-tune from later weights gets its own)")
     ap.add_argument("--report-only", action="store_true", help="rewrite results.md from results.json and stop")
+    ap.add_argument("--figures", type=int, default=0, metavar="K",
+                    help="after training (or with --report-only): the floor lines of the first K held-out "
+                         "panoramas against their annotation (floor_lines.png, no image pixels), and "
+                         "`u2rle predict` overlays on the real images in --out/overlays (kept local: ZInD terms)")
     args = ap.parse_args(argv)
     if args.report_only:
         results = json.loads((args.out / "results.json").read_text())
         (args.out / "results.md").write_text(_markdown(results))
         _plot(results, args.out / "iou_vs_samples.png")
+        if args.figures:
+            _figures(args, results)
         return 0
     import torch
 
@@ -176,7 +182,77 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"[{ft} epoch {k}] held-out {s}", flush=True)
     results["wall_s_this_run"] = time.perf_counter() - t_start
     save()
+    if args.figures:
+        _figures(args, results)
     return 0
+
+
+def _last_models(out: Path, results: dict[str, Any]) -> tuple[str, dict[str, Path]]:
+    """The arm with the most samples seen whose last checkpoints are on disk, and those."""
+    for q in sorted(results["points"], key=lambda q: -q["samples_seen"]):
+        ck = {st: out / q["arm"] / st / "last.pt" for st in ("initial", "refine")}
+        if all(p.is_file() for p in ck.values()):
+            return q["arm"], ck
+    raise FileNotFoundError(f"{out}: no arm has both stages' last.pt")
+
+
+def _figures(args: argparse.Namespace, results: dict[str, Any]) -> None:
+    """Floor boundaries of the first ``args.figures`` held-out panoramas (by name, not by
+    score): annotation, initial stage and merged model in image coordinates, and the floor
+    polygons from above. Drawn without the panoramas' pixels; the real-image overlays of
+    ``u2rle predict`` go to ``--out/overlays``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from u2rle import geometry
+    from u2rle.metrics import iou_2d
+    from u2rle.predict import Predictor, predict_files
+
+    zind = f"zind:{args.zind},{ZIND_OPTIONS}"
+    arm, ck = _last_models(args.out, results)
+    pset = cached_predictions(ck["initial"], ck["refine"], zind, "test", args.out / "pred-cache", width=args.width,
+                              batch_size=4)
+    order = np.argsort(pset.names)[: args.figures]
+    fig, axes = plt.subplots(len(order), 2, figsize=(11, 2.6 * len(order)), squeeze=False,
+                             gridspec_kw={"width_ratios": [2.2, 1]})
+    cols = np.arange(pset.width)
+    for row, i in enumerate(order):
+        h = float(pset.camera_height_m[i])
+        merged, _ = POLICY.apply(pset.init_floor_lat[i : i + 1], pset.ref_floor_lat[i : i + 1],
+                                 pset.init_sigma_lat[i : i + 1], pset.camera_height_m[i : i + 1])
+        ax = axes[row, 0]
+        for lat, style, label in ((pset.gt_floor_lat[i], "k-", "annotation"),
+                                  (pset.init_floor_lat[i], "--", "initial stage"), (merged[0], "-", "merged")):
+            ax.plot(cols, geometry.lat_to_row(lat, pset.width // 2), style, lw=1, label=label)
+        ax.set_ylim(pset.width // 2, pset.width // 4)
+        ax.set_xlim(0, pset.width)
+        ax.set_ylabel("image row")
+        ax.set_title(f"{pset.names[i]}: floor boundary (lower half of the panorama)", fontsize=8)
+        ax.legend(fontsize=6, loc="lower right")
+        ax = axes[row, 1]
+        depth = np.clip(geometry.floor_lat_to_depth(merged[0], h), 1e-3, 50.0)  # as the metrics clip it
+        poly = depth[:, None] * geometry.lon_to_dir(geometry.column_lons(pset.width))
+        gt = pset.gt_polygons[i]
+        for q, style, label in ((gt, "k-", "annotation"), (poly, "-", f"merged, IoU {100 * iou_2d(poly, gt):.0f} %")):
+            q = np.vstack([q, q[:1]])
+            ax.plot(q[:, 0], q[:, 1], style, lw=1, label=label)
+        ax.set_aspect("equal")
+        ax.legend(fontsize=6)
+        ax.set_title("floor from above (m)", fontsize=8)
+    axes[-1, 0].set_xlabel("image column")
+    fig.suptitle(f"held-out ZInD rooms, {arm} models (ResNet-18, {args.width // 2}x{args.width})", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(args.out / "floor_lines.png", dpi=110)
+    plt.close(fig)
+    by_name = {smp.name: Path(smp.image_path) for smp in open_spec(zind, split="test")}
+    images = [by_name[str(pset.names[i])] for i in order]
+    predictor = Predictor(ck["initial"], ck["refine"], POLICY, width=args.width, precision="fp32")
+    status = predict_files(predictor, [p for p in images if p.is_file()], args.out / "overlays", workers=0,
+                           progress=False)
+    print(f"floor lines: {args.out / 'floor_lines.png'}; overlays ({len(status)} panoramas): "
+          f"{args.out / 'overlays'}", flush=True)
 
 
 def _plot(results: dict[str, Any], path: Path) -> None:
