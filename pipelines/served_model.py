@@ -81,10 +81,11 @@ class U2rleModel(mlflow.pyfunc.PythonModel):
     def load_context(self, context) -> None:
         from u2rle.model_package import load_predictor
 
-        # the same precision rule as `u2rle predict` (auto: bf16 where the hardware runs it),
-        # so a served answer equals the command's for the same image
+        # the same precision and layout rule as `u2rle predict` (auto: bf16 + channels-last, and
+        # so the fused CPU kernels, where the hardware runs bf16), so a served answer equals the
+        # command's for the same image
         self.predictor = load_predictor(context.artifacts["u2rle"], device=os.environ.get(DEVICE_ENV, "auto"),
-                                        precision="auto")
+                                        precision="auto", channels_last=None)
 
     def predict(self, context, model_input: pd.DataFrame, params=None):  # DataFrame: no type-hint conversion
         """``model_input``: DataFrame (``image``, ``camera_height_m``) -> list of dicts, one per row."""

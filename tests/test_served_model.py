@@ -182,10 +182,16 @@ def test_served_model_answers_a_real_panorama_like_predict(sweep, zind_root, tmp
         assert main(["predict", str(image), "--out", str(tmp_path / how), "--camera-height", "1.5",
                      "--device", "cpu", *args]) == 0
         outs[how] = json.loads((tmp_path / how / f"{image.stem}.json").read_text())
+    # fp32: the same numbers; bf16 (auto on AMX / AVX512-BF16 CPUs): the fused oneDNN kernels
+    # round differently for a 2-row request than for one image, within bf16 rounding (~4 mm here)
+    from u2rle.runtime import resolve_precision
+
+    atol = 1e-6 if resolve_precision("auto", torch.device("cpu")) == "fp32" else 2e-2
     for local in outs.values():
         assert len(served["polygon_m"]) == len(local["polygon_m"]) == 128
-        np.testing.assert_allclose(np.array(served["polygon_m"]), np.array(local["polygon_m"]), rtol=0, atol=1e-6)
-        assert served["area_m2"] == pytest.approx(local["area_m2"], abs=1e-6)
+        np.testing.assert_allclose(np.array(served["polygon_m"]), np.array(local["polygon_m"]), rtol=0, atol=atol)
+        area_tol = 1e-6 if atol == 1e-6 else 1e-2 * local["area_m2"]
+        assert served["area_m2"] == pytest.approx(local["area_m2"], abs=area_tol)
         assert served["policy"] == local["policy"] == result["policy"]
         assert set(served) == set(local) - {"image"}  # the same fields as predict's JSON
     # the row without a height used 1.6 m: where both rows took their boundary from the same
