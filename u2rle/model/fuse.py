@@ -142,8 +142,7 @@ class _FusedBlock(nn.Module):
 
     def __init__(self, block: BasicBlock | Bottleneck, dtype: torch.dtype) -> None:
         super().__init__()
-        names = ("conv1", "conv2", "conv3") if isinstance(block, Bottleneck) else ("conv1", "conv2")
-        self.convs = nn.ModuleList(FusedConv2d(getattr(block, n), True, dtype) for n in names)
+        self.convs = nn.ModuleList(FusedConv2d(getattr(block, c), True, dtype) for c, _ in _PAIRS[type(block)])
         ds = block.downsample
         self.downsample = None if ds is None else FusedConv2d(ds[0], False, dtype)
 
