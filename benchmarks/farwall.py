@@ -61,8 +61,11 @@ INITIAL_EPOCHS = 10
 EPOCHS = 6  # every refinement variant
 FAR40 = TRAIN_DATA.replace(",val_size", ",far_frac=0.4,val_size")
 FAR_VAL_SELECT = ("select_metric=far_depth_err",)
+# 120 validation rooms of the far-rich training distribution (its own val stream: disjoint
+# from the training rooms and from both test sets), for choosing the refinement checkpoint
+FAR40_VAL = f"synthetic:n={TRAIN_N},seed=0,far_frac=0.4,val_size=120,split=val,{RENDER}"
 # the variants run for every seed of the seed study (--seed 1, 2, ...)
-SEED_VARIANTS = ("baseline", "combo")
+SEED_VARIANTS = ("baseline", "combo", "combo_val", "combo_long")
 
 # Set by configure(seed): the training seed changes the initialisation, the batch order and
 # the augmentation draws of both stages; the rooms (data seeds) and the test sets stay fixed.
@@ -107,6 +110,12 @@ def configure(seed: int, width: int = 256, initial_epochs: int = INITIAL_EPOCHS,
         "far40": (_refine(data=FAR40), "ours: 40 % of the training rooms from the far profile (far_frac=0.4)"),
         "combo": (_refine(*warm, "loss.floor_weight=metric", "optim.schedule=cosine", data=FAR40),
                   "ours: warm + metric + far_frac 0.4 + cosine"),
+        "combo_val": (_refine(*warm, "loss.floor_weight=metric", "optim.schedule=cosine", *FAR_VAL_SELECT,
+                               data=FAR40, val=FAR40_VAL),
+                      "ours: combo, checkpoint on far_depth_err of 120 far-rich validation rooms"),
+        "combo_long": (_refine(*warm, "loss.floor_weight=metric", "optim.schedule=cosine", *FAR_VAL_SELECT,
+                                data=FAR40, val=FAR40_VAL, epochs=2 * epochs),
+                       "ours: combo_val with twice the epochs (cosine over 12)"),
         "combo_cold": (_refine("loss.floor_weight=metric", "optim.schedule=cosine", data=FAR40),
                        "ours: combo without the warm start (metric + far_frac 0.4 + cosine)"),
         "depth2": (_refine("loss.floor_weight=depth2"), "ours: |y^-y| (d^2+h^2)/h"),

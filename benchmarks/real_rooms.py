@@ -13,8 +13,12 @@ The protocol (docs/appearance.md):
    Both use home clutter and the real camera model. Each stage (initial, refinement) is
    trained one epoch at a time (``resume``) and after each epoch the merged model (paper
    merge policy, 0.2 m / 5 m) is scored on the held-out rooms.
-3. ``finetune``: both stages of the ``real`` arm's last epoch fine-tuned on the training
-   rooms' panos (photometric augmentation on), scored after each epoch.
+3. ``anneal`` (``--anneal-epochs E``): both stages of the ``real`` arm's last epoch trained
+   ``E`` more epochs on the same data with the learning rate decaying to zero (cosine, fresh
+   Adam state): the constant-rate arm's end point, cooled down. Scored once, at its end.
+4. ``finetune``: both stages of the ``real`` arm's last epoch (or of ``--ft-from anneal``)
+   fine-tuned on the training rooms' panos (photometric augmentation on), scored after each
+   epoch.
 
 Resumable: rerun the same command; finished epochs and scores are read back from
 ``--out``. Writes ``results.json`` and ``results.md`` (2D IoU and depth error at 1-4 m
@@ -60,11 +64,11 @@ def _depth_1_4(pset, policy: MergePolicy) -> float:
 
 
 def _stage_cfg(stage: str, data: str, args: argparse.Namespace, epochs: int, lr: float, batch: int,
-               init: str | None = None, photometric: bool = False) -> TrainConfig:
+               init: str | None = None, photometric: bool = False, schedule: str = "constant") -> TrainConfig:
     return from_dict(TrainConfig, {
         "stage": stage, "data": data, "width": args.width,
         "model": {"backbone": "resnet18", "compression": "cphc", "rnn_hidden": 128, "rnn_layers": 1},
-        "optim": {"epochs": epochs, "batch_size": batch, "lr": lr}, "workers": 0, "seed": 0,
+        "optim": {"epochs": epochs, "batch_size": batch, "lr": lr, "schedule": schedule}, "workers": 0, "seed": 0,
         "augment": {"photometric": photometric}, "init_checkpoint": init, "log_every": 50,
         "max_val_samples": args.val_size,
     }, f"real_rooms {stage}")
@@ -91,7 +95,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--ratio", type=float, default=0.8, help="appearance_ratio of the real arm")
-    ap.add_argument("--arms", default="procedural,real,finetune")
+    ap.add_argument("--arms", default="procedural,real,finetune",
+                    help="comma-separated: procedural, real, anneal, finetune")
+    ap.add_argument("--anneal-epochs", type=int, default=3,
+                    help="epochs of the anneal arm (cosine decay from --lr to 0, from the real arm's end)")
+    ap.add_argument("--ft-from", default="real", choices=["real", "anneal"],
+                    help="the arm whose last weights the fine-tune starts from")
     ap.add_argument("--ft-name", default="finetune",
                     help="name of the fine-tune arm (a second fine-tune from later weights gets its own)")
     ap.add_argument("--report-only", action="store_true", help="rewrite results.md from results.json and stop")
@@ -159,13 +168,37 @@ def main(argv: list[str] | None = None) -> int:
                 results["points"].append({"arm": arm, "epoch": k, "samples_seen": 2 * k * args.n, **s})
                 save()
                 print(f"[{arm} epoch {k}] held-out {s}", flush=True)
-    if "finetune" in arms:
-        ft = args.ft_name
+    if "anneal" in arms:
         start = {st: out / "real" / st / "last.pt" for st in ("initial", "refine")}
         if not all(p.is_file() for p in start.values()):
-            print("finetune: the real arm has not finished; skipped", flush=True)
+            print("anneal: the real arm has not run; skipped", flush=True)
+        else:
+            real_epochs = _epochs_done(start["initial"])
+            ck = {}
+            for stage in ("initial", "refine"):
+                cfg = _stage_cfg(stage, specs["real"], args, args.anneal_epochs, args.lr, args.batch,
+                                 init=str(start[stage]), schedule="cosine")
+                t0 = time.perf_counter()
+                ck[stage] = train(cfg, out / "anneal" / stage, progress=False, resume=True).last_checkpoint
+                print(f"[anneal {stage}] {time.perf_counter() - t0:.0f}s", flush=True)
+            if ("anneal", args.anneal_epochs) not in done:
+                s = _score(ck["initial"], ck["refine"], zind, out / "pred-cache", args.width)
+                results["points"].append({"arm": "anneal", "epoch": args.anneal_epochs, "from_arm": "real",
+                                          "from_real_epoch": real_epochs,
+                                          "samples_seen": 2 * (real_epochs + args.anneal_epochs) * args.n, **s})
+                save()
+                print(f"[anneal] held-out {s}", flush=True)
+    if "finetune" in arms:
+        ft = args.ft_name
+        start = {st: out / args.ft_from / st / "last.pt" for st in ("initial", "refine")}
+        if not all(p.is_file() for p in start.values()):
+            print(f"finetune: the {args.ft_from} arm has not finished; skipped", flush=True)
         else:
             n_train = results["protocol"]["train_panos"]
+            origin = max((q for q in results["points"] if q["arm"] == args.ft_from), key=lambda q: q["samples_seen"],
+                         default=None)
+            if origin is None:
+                raise SystemExit(f"finetune: no scored point of the {args.ft_from} arm in {res_path}")
             for k in range(1, args.ft_epochs + 1):
                 ck = {}
                 for stage in ("initial", "refine"):
@@ -173,11 +206,9 @@ def main(argv: list[str] | None = None) -> int:
                     ck[stage] = train(cfg, out / ft / stage, progress=False, resume=True).last_checkpoint
                 if (ft, k) not in done:
                     s = _score(ck["initial"], ck["refine"], zind, out / "pred-cache", args.width)
-                    import torch
-
-                    real_epochs = int(torch.load(start["initial"], map_location="cpu", weights_only=True)["epoch"]) + 1
-                    results["points"].append({"arm": ft, "epoch": k, "from_real_epoch": real_epochs,
-                                              "samples_seen": 2 * real_epochs * args.n + 2 * k * n_train, **s})
+                    results["points"].append({"arm": ft, "epoch": k, "from_arm": args.ft_from,
+                                              "from_real_epoch": origin.get("from_real_epoch", origin["epoch"]),
+                                              "samples_seen": origin["samples_seen"] + 2 * k * n_train, **s})
                     save()
                     print(f"[{ft} epoch {k}] held-out {s}", flush=True)
     results["wall_s_this_run"] = time.perf_counter() - t_start
@@ -185,6 +216,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.figures:
         _figures(args, results)
     return 0
+
+
+def _epochs_done(checkpoint: Path) -> int:
+    """How many epochs the run that wrote ``checkpoint`` (a ``last.pt``) had finished."""
+    import torch
+
+    return int(torch.load(checkpoint, map_location="cpu", weights_only=True)["epoch"]) + 1
 
 
 def _last_models(out: Path, results: dict[str, Any]) -> tuple[str, dict[str, Path]]:
@@ -295,7 +333,8 @@ def _markdown(results: dict[str, Any]) -> str:
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for q in results["points"]:
-        arm = q["arm"] + (f" (from real epoch {q['from_real_epoch']})" if "from_real_epoch" in q else "")
+        arm = q["arm"] + (f" (from {q.get('from_arm', 'real')}, real epoch {q['from_real_epoch']})"
+                          if "from_real_epoch" in q else "")
         lines.append(f"| {arm} | {q['epoch']} | {q['samples_seen']} | {100 * q['iou2d']:.1f} | "
                      f"{100 * q['iou2d_initial']:.1f} | {100 * q['iou2d_refine']:.1f} | {q['depth_err_1_4m']:.3f} |")
     return "\n".join(lines) + "\n"
