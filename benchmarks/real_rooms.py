@@ -104,6 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ft-name", default="finetune",
                     help="name of the fine-tune arm (a second fine-tune from later weights gets its own)")
     ap.add_argument("--report-only", action="store_true", help="rewrite results.md from results.json and stop")
+    ap.add_argument("--policy-on-train", action="store_true",
+                    help="also score each arm's last models with merge thresholds searched (objective iou2d) on "
+                         "the training rooms' real panoramas: never on the held-out rooms")
     ap.add_argument("--figures", type=int, default=0, metavar="K",
                     help="after training (or with --report-only): the floor lines of the first K held-out "
                          "panoramas against their annotation (floor_lines.png, no image pixels), and "
@@ -211,11 +214,47 @@ def main(argv: list[str] | None = None) -> int:
                                               "samples_seen": origin["samples_seen"] + 2 * k * n_train, **s})
                     save()
                     print(f"[{ft} epoch {k}] held-out {s}", flush=True)
+    if args.policy_on_train:
+        results["policy_on_train"] = _policy_on_train(out, zind, args.width)
     results["wall_s_this_run"] = time.perf_counter() - t_start
     save()
     if args.figures:
         _figures(args, results)
     return 0
+
+
+def _policy_on_train(out: Path, zind: str, width: int) -> dict[str, Any]:
+    """Each arm's last models with the merge thresholds searched on the *training* rooms'
+    panoramas (2D IoU), scored on the held-out rooms beside the paper's fixed policy.
+
+    No held-out panorama enters the search. For the pre-training arms the training panoramas
+    are unseen real images; the fine-tuned models were trained on them, so their search sees
+    the refinement stage at its best (said in the table).
+    """
+    from u2rle.merge import search_policy
+
+    rows = {}
+    for arm in ("procedural", "real", "anneal", "finetune", "finetune_anneal"):
+        ck = {st: out / arm / st / "last.pt" for st in ("initial", "refine")}
+        if not all(p.is_file() for p in ck.values()):
+            continue
+        train_set = cached_predictions(ck["initial"], ck["refine"], zind, "train", out / "pred-cache",
+                                       width=width, batch_size=4)
+        search = search_policy(train_set, objective="iou2d")
+        test = cached_predictions(ck["initial"], ck["refine"], zind, "test", out / "pred-cache", width=width,
+                                  batch_size=4)
+        searched = evaluate_predictions(test, search.policy)
+        paper = evaluate_predictions(test, POLICY)
+        rows[arm] = {"epochs": _epochs_done(ck["initial"]), "policy": search.policy.to_dict(),
+                     "train_panos": len(train_set.gt_depth_m),
+                     "iou2d_searched": float(searched["merged"]["iou2d"]),
+                     "depth_err_1_4m_searched": _depth_1_4(test, search.policy),
+                     "iou2d_paper": float(paper["merged"]["iou2d"]), "iou2d_initial": float(paper["initial"]["iou2d"]),
+                     "iou2d_refine": float(paper["refine"]["iou2d"]),
+                     "merged_frac_searched": float(search.policy.merge_mask(
+                         test.init_floor_lat, test.init_sigma_lat, test.camera_height_m).mean())}
+        print(f"[policy on train rooms] {arm}: {rows[arm]}", flush=True)
+    return rows
 
 
 def _epochs_done(checkpoint: Path) -> int:
@@ -337,6 +376,19 @@ def _markdown(results: dict[str, Any]) -> str:
                           if "from_real_epoch" in q else "")
         lines.append(f"| {arm} | {q['epoch']} | {q['samples_seen']} | {100 * q['iou2d']:.1f} | "
                      f"{100 * q['iou2d_initial']:.1f} | {100 * q['iou2d_refine']:.1f} | {q['depth_err_1_4m']:.3f} |")
+    pot = results.get("policy_on_train")
+    if pot:
+        lines += ["", "Merge thresholds searched on the training rooms' real panoramas (objective 2D IoU; "
+                  "never on the held-out rooms), each arm's last models, scored on the held-out rooms:", "",
+                  "| arm (last models) | thresholds u / d (m) | columns merged | 2D IoU merged, searched % "
+                  "| merged, paper 0.2 m / 5 m % | initial % | refine % | depth err 1-4 m, searched (m) |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|"]
+        for arm, r in pot.items():
+            note = " (trained on those panoramas)" if arm.startswith("finetune") else ""
+            lines.append(f"| {arm}{note} | {r['policy']['u_threshold']:g} / {r['policy']['distance_threshold']:g} "
+                         f"| {100 * r['merged_frac_searched']:.0f} % | {100 * r['iou2d_searched']:.1f} "
+                         f"| {100 * r['iou2d_paper']:.1f} | {100 * r['iou2d_initial']:.1f} "
+                         f"| {100 * r['iou2d_refine']:.1f} | {r['depth_err_1_4m_searched']:.3f} |")
     return "\n".join(lines) + "\n"
 
 

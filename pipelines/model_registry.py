@@ -154,38 +154,53 @@ def _input_example(width: int = 256):
     return pd.DataFrame({"image": [base64.b64encode(buf.tobytes()).decode("ascii")], "camera_height_m": [1.6]})
 
 
-def _output_schema(example: dict[str, Any]):
-    """The output columns of one prediction: scalars typed, lists as arrays, anything nested ``Any``."""
+# One prediction's fields (``u2rle predict``'s JSON without ``image``; see
+# :meth:`u2rle.predict.Prediction.to_json`) as (name, type, required): "double[]" is an array
+# of numbers (null where not finite), "double[][]" a list of [x, y] points, "any" a nested
+# object. Declared, not derived from one example's output: an example cannot say which
+# fields may be null (a panorama without a ceiling estimate, a model without a corner head),
+# and logging the model then costs no forward pass (tests compare it with real outputs).
+OUTPUT_FIELDS: tuple[tuple[str, str, bool], ...] = (
+    ("width", "long", True),
+    ("camera_height_m", "double", True),
+    ("ceiling_height_m", "double", False),
+    ("area_m2", "double", True),
+    ("stages", "string[]", True),
+    ("policy", "any", True),
+    ("floor_lat", "double[]", True),
+    ("ceil_lat", "double[]", True),
+    ("depth_m", "double[]", True),
+    ("depth_head_m", "double[]", True),
+    ("sigma", "double[]", True),
+    ("uncertainty_m", "double[]", True),
+    ("merged", "boolean[]", True),
+    ("polygon_m", "double[][]", True),
+    ("polygon_simplified_m", "double[][]", True),
+    ("corner", "double[]", False),
+    ("floor_plan", "any", True),
+    ("conventions", "string", True),
+)
+
+
+def _output_schema():
     from mlflow.types.schema import AnyType, Array, ColSpec, DataType, Schema
 
-    def spec(value: Any):
-        if isinstance(value, bool):
-            return DataType.boolean
-        if isinstance(value, int):
-            return DataType.long
-        if isinstance(value, float):
-            return DataType.double
-        if isinstance(value, str):
-            return DataType.string
-        if isinstance(value, list):
-            items = [v for v in value if v is not None]
-            if items and not isinstance(items[0], dict):
-                inner = spec(items[0])
-                if not isinstance(inner, AnyType):
-                    return Array(inner)
-        return AnyType()
+    def spec(kind: str):
+        if kind == "any":
+            return AnyType()
+        if kind.endswith("[]"):
+            return Array(spec(kind[:-2]))
+        return getattr(DataType, kind)
 
-    return Schema([ColSpec(spec(v), k, required=v is not None) for k, v in example.items()])
+    return Schema([ColSpec(spec(kind), name, required=required) for name, kind, required in OUTPUT_FIELDS])
 
 
-def _signature(predictor, example_frame):
+def _signature():
     from mlflow.models import ModelSignature
     from mlflow.types.schema import ColSpec, DataType, Schema
 
-    from pipelines.served_model import predict_rows
-
     inputs = Schema([ColSpec(DataType.string, "image"), ColSpec(DataType.double, "camera_height_m", required=False)])
-    return ModelSignature(inputs=inputs, outputs=_output_schema(predict_rows(predictor, example_frame)[0]))
+    return ModelSignature(inputs=inputs, outputs=_output_schema())
 
 
 def _requirements() -> list[str]:
@@ -204,7 +219,7 @@ def _requirements() -> list[str]:
 
 
 def _pyfunc_kwargs(package_dir: Path, work: Path) -> dict[str, Any]:
-    from u2rle.model_package import load_predictor, read_package
+    from u2rle.model_package import read_package
 
     pkg = read_package(package_dir)
     code = work / CODE_FILE
@@ -213,7 +228,7 @@ def _pyfunc_kwargs(package_dir: Path, work: Path) -> dict[str, Any]:
     return {
         "python_model": str(code),
         "artifacts": {"u2rle": str(package_dir)},
-        "signature": _signature(load_predictor(package_dir, device="cpu"), example),
+        "signature": _signature(),  # MLflow still runs the input example through the model (served form)
         "input_example": example,
         "pip_requirements": _requirements(),
         "metadata": {"u2rle_version": pkg.u2rle_version, "code_revision": pkg.code_revision,
