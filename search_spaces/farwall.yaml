@@ -1,11 +1,13 @@
 description: >
-  The far-wall sweep (issue 11), sized for 2 CPU cores (one initial stage, then about 7 minutes a trial): ResNet-18
+  The far-wall sweep (issue 11), sized for 2 CPU cores (one initial stage, then about 10 minutes a trial): ResNet-18
   + CPHC at 128x256 on 300 synthetic rooms, searching the refinement stage's nu, the corner
   weight lambda, the outward stretch range and the merge thresholds. Fixed settings are the
   far-wall study's best variant (docs/farwall.md, "combo"): the refinement stage trains on
   rooms of which 40 % come from the far profile (far_frac, ours), with the floor term in
-  metres (floor_weight metric, ours) and a cosine schedule. Validation rooms are far-rich
-  too, so the merge search and the refinement checkpoint see distant walls. The study's
+  metres (floor_weight metric, ours) and a cosine schedule over 12 epochs ("combo_long":
+  twice the initial study's 6, the study's best three-seed result). Validation rooms are
+  far-rich too (120 rooms, 40 % far), so the merge search and the refinement checkpoint see
+  distant walls. The study's
   other winning option, warm-starting the refinement stage from the trial's initial stage
   (refine_init: initial, ours), is set too.
   The corner weight lambda is searched for the refinement stage only, so every trial shares
@@ -15,7 +17,7 @@ trial:
   shared:
     data: "synthetic:n=300,seed=0,val_size=40,test_size=100"
     # far-rich validation for both stages: the merge is chosen on one validation set
-    val_data: "synthetic:n=300,seed=0,far_frac=0.4,val_size=40,test_size=100,split=val"
+    val_data: "synthetic:n=300,seed=0,far_frac=0.4,val_size=120,test_size=100,split=val"
     width: 256
     model: {backbone: resnet18, compression: cphc, rnn_hidden: 64, rnn_layers: 1}
     optim: {epochs: 6, batch_size: 8, lr: 0.0005, schedule: cosine}
@@ -24,6 +26,7 @@ trial:
     optim: {epochs: 10}
   refine:
     data: "synthetic:n=300,seed=0,far_frac=0.4,val_size=40,test_size=100"
+    optim: {epochs: 12}
     loss: {floor_weight: metric}
     select_metric: far_depth_err
   merge: {objective: depth_err_mean}

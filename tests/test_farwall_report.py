@@ -60,3 +60,16 @@ def test_seed_summary_sees_a_refinement_stage_that_loses_a_bin(farwall):
     ch = sm["far"]["checks"]
     assert ch["refine_wins"] == [5, 6, 8, 9, 10] and ch["refine_better_every_far_bin"] is False
     assert ch["merged_paper"]["iou_better"] is False and ch["merged_paper"]["far_ratio"] == (1.0, 0.0)
+
+
+def test_seed_overview_prints_each_variants_checks(farwall):
+    ini = [0.1] * 4 + [0.5, 0.6, 0.8, 1.0, 1.2, 2.0]
+    ref = [0.3] * 4 + [0.4, 0.5, 0.9, 0.9, 1.0, 1.5]  # worse in bin 7
+    mer = ini[:4] + [e * 0.5 for e in ini[4:]]
+    sm = {"combo": farwall.seed_summary({3: _result(ini, ref, mer, iou=(0.70, 0.7, 0.75))})}
+    header, rule, row = farwall.seed_overview(sm)
+    assert header.count("|") == rule.count("|") == row.count("|") == 7
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[0] == "combo (3)" and cells[1] == "0.50 ± 0.00" and cells[2] == "1.000 ± 0.000"
+    assert cells[3] == "5, 6, 8, 9, 10 (5/6)"
+    assert cells[4] == "none" and cells[5] == "75.0 / 70.0"
