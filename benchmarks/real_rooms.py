@@ -111,6 +111,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="after training (or with --report-only): the floor lines of the first K held-out "
                          "panoramas against their annotation (floor_lines.png, no image pixels), and "
                          "`u2rle predict` overlays on the real images in --out/overlays (kept local: ZInD terms)")
+    ap.add_argument("--figures-arm", help="the arm whose last models the figures show (default: the one with the "
+                    "most samples seen)")
+    ap.add_argument("--figures-policy", choices=["paper", "train"], default="paper",
+                    help="merge policy of the figures: the paper's 0.2 m / 5 m, or the one --policy-on-train searched")
     args = ap.parse_args(argv)
     if args.report_only:
         results = json.loads((args.out / "results.json").read_text())
@@ -288,7 +292,22 @@ def _figures(args: argparse.Namespace, results: dict[str, Any]) -> None:
     from u2rle.predict import Predictor, predict_files
 
     zind = f"zind:{args.zind},{ZIND_OPTIONS}"
-    arm, ck = _last_models(args.out, results)
+    if args.figures_arm:
+        arm = args.figures_arm
+        ck = {st: args.out / arm / st / "last.pt" for st in ("initial", "refine")}
+        missing = [str(p) for p in ck.values() if not p.is_file()]
+        if missing:
+            raise SystemExit(f"--figures-arm {arm}: no checkpoint {', '.join(missing)}")
+    else:
+        arm, ck = _last_models(args.out, results)
+    policy, policy_label = POLICY, "paper 0.2 m / 5 m"
+    if args.figures_policy == "train":
+        searched = (results.get("policy_on_train") or {}).get(arm)
+        if searched is None:
+            raise SystemExit(f"--figures-policy train: no policy searched for {arm} (run with --policy-on-train)")
+        policy = MergePolicy.from_dict(searched["policy"])
+        policy_label = (f"searched on the training rooms, {policy.u_threshold:g} m / "
+                        f"{policy.distance_threshold:g} m")
     pset = cached_predictions(ck["initial"], ck["refine"], zind, "test", args.out / "pred-cache", width=args.width,
                               batch_size=4)
     order = np.argsort(pset.names)[: args.figures]
@@ -297,7 +316,7 @@ def _figures(args: argparse.Namespace, results: dict[str, Any]) -> None:
     cols = np.arange(pset.width)
     for row, i in enumerate(order):
         h = float(pset.camera_height_m[i])
-        merged, _ = POLICY.apply(pset.init_floor_lat[i : i + 1], pset.ref_floor_lat[i : i + 1],
+        merged, _ = policy.apply(pset.init_floor_lat[i : i + 1], pset.ref_floor_lat[i : i + 1],
                                  pset.init_sigma_lat[i : i + 1], pset.camera_height_m[i : i + 1])
         ax = axes[row, 0]
         for lat, style, label in ((pset.gt_floor_lat[i], "k-", "annotation"),
@@ -319,13 +338,14 @@ def _figures(args: argparse.Namespace, results: dict[str, Any]) -> None:
         ax.legend(fontsize=6)
         ax.set_title("floor from above (m)", fontsize=8)
     axes[-1, 0].set_xlabel("image column")
-    fig.suptitle(f"held-out ZInD rooms, {arm} models (ResNet-18, {args.width // 2}x{args.width})", fontsize=9)
+    fig.suptitle(f"held-out ZInD rooms, {arm} models (ResNet-18, {args.width // 2}x{args.width}), merge policy "
+                 f"{policy_label}", fontsize=9)
     fig.tight_layout()
     fig.savefig(args.out / "floor_lines.png", dpi=110)
     plt.close(fig)
     by_name = {smp.name: Path(smp.image_path) for smp in open_spec(zind, split="test")}
     images = [by_name[str(pset.names[i])] for i in order]
-    predictor = Predictor(ck["initial"], ck["refine"], POLICY, width=args.width, precision="fp32")
+    predictor = Predictor(ck["initial"], ck["refine"], policy, width=args.width, precision="fp32")
     status = predict_files(predictor, [p for p in images if p.is_file()], args.out / "overlays", workers=0,
                            progress=False)
     print(f"floor lines: {args.out / 'floor_lines.png'}; overlays ({len(status)} panoramas): "
