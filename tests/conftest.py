@@ -50,6 +50,22 @@ def tiny_train_config(tmp_data: str = "synthetic:n=8,seed=0,val_size=4,test_size
                        optim=optim, workers=kw.pop("workers", 0), **kw)
 
 
+def untrained_checkpoints(root: Path, width: int = 256) -> dict[str, Path]:
+    """Untrained initial and refinement checkpoints of the tiny config (architecture and
+    plumbing only), seeded: ``{"initial": path, "refine": path}``."""
+    import torch
+
+    from u2rle.model import build_model
+    from u2rle.train import save_checkpoint
+
+    out = {}
+    for stage in ("initial", "refine"):
+        torch.manual_seed(0)
+        cfg = tiny_train_config("synthetic:n=6,seed=5,val_size=3,test_size=3", stage=stage, width=width)
+        out[stage] = save_checkpoint(root / f"{stage}.pt", build_model(cfg.model), cfg)
+    return out
+
+
 @pytest.fixture
 def tiny_config():
     return tiny_train_config

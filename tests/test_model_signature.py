@@ -7,14 +7,11 @@ import json
 
 import cv2
 import pytest
-import torch
 
 from pipelines.model_registry import OUTPUT_FIELDS, _signature
-from u2rle.model import build_model
 from u2rle.predict import Predictor
-from u2rle.train import save_checkpoint
 
-from .conftest import tiny_train_config
+from .conftest import untrained_checkpoints
 
 
 def _conforms(value, kind: str) -> bool:
@@ -43,12 +40,7 @@ def test_conforms_rejects_what_it_should():
 
 @pytest.fixture(scope="module")
 def prediction(tmp_path_factory, zind_root):
-    root = tmp_path_factory.mktemp("sig")
-    ck = {}
-    for stage in ("initial", "refine"):
-        torch.manual_seed(0)
-        cfg = tiny_train_config("synthetic:n=6,seed=5,val_size=3,test_size=3", stage=stage, width=128)
-        ck[stage] = save_checkpoint(root / f"{stage}.pt", build_model(cfg.model), cfg)
+    ck = untrained_checkpoints(tmp_path_factory.mktemp("sig"), width=128)
     image = cv2.cvtColor(cv2.imread(str(next((zind_root / "000" / "panos").glob("*.jpg")))), cv2.COLOR_BGR2RGB)
     pred = Predictor(ck["initial"], ck["refine"], precision="fp32", always_refine=True).predict_image(image, 1.5)
     return json.loads(json.dumps(pred.to_json()))  # as served: through JSON

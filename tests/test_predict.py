@@ -12,22 +12,14 @@ import torch
 from u2rle import geometry as g
 from u2rle.cli import main
 from u2rle.evaluate import evaluate_checkpoints
-from u2rle.model import build_model
-from u2rle.train import save_checkpoint
 
-from .conftest import tiny_train_config
+from .conftest import untrained_checkpoints
 
 
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory):
     """Untrained initial and refinement checkpoints (architecture and plumbing only)."""
-    root = tmp_path_factory.mktemp("ckpt")
-    out = {}
-    for stage in ("initial", "refine"):
-        torch.manual_seed(0)
-        cfg = tiny_train_config("synthetic:n=6,seed=5,val_size=3,test_size=3", stage=stage, width=256)
-        out[stage] = save_checkpoint(root / f"{stage}.pt", build_model(cfg.model), cfg)
-    return out
+    return untrained_checkpoints(tmp_path_factory.mktemp("ckpt"), width=256)
 
 
 def test_predict_real_panorama_end_to_end(checkpoints, zind_root, tmp_path):
