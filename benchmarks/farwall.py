@@ -605,15 +605,23 @@ def sweep_report(sweep_dir: Path) -> str:
                 "Merged, the trial's policy": t["merged"]}
         if "merged_paper" in t:
             rows["Merged, paper 0.2 m / 5 m"] = t["merged_paper"]
-        far = _mean_bins(t["merged"], FAR_BINS) / _mean_bins(t["initial"], FAR_BINS)
-        near = _mean_bins(t["merged"], NEAR_BINS) / _mean_bins(t["initial"], NEAR_BINS)
+        def ratios(row: dict[str, Any]) -> str:
+            far = _mean_bins(row, FAR_BINS) / _mean_bins(t["initial"], FAR_BINS)
+            return f"far (5–10 m) {far:.2f}, near (1–4 m) " \
+                   f"{_mean_bins(row, NEAR_BINS) / _mean_bins(t['initial'], NEAR_BINS):.3f}"
+
         wins = [k for k in FAR_BINS if t["refine"][f"depth_err_{k}m"] < t["initial"][f"depth_err_{k}m"]]
+        table = paper_table(rows)
+        paper = (load_paper_tables() or {}).get("ablation_two_stage_zind") or {}
+        for label, row in paper.items():  # the paper's ZInD rows, for scale
+            table += f"\n| *paper, ZInD: {label}* | " + " | ".join(f"*{v:.2f}*" for v in row["bins"]) + " | |"
         lines += ["", f"Best trial {best} on the far profile's test split "
                   "(`synthetic:n=100,seed=11,profile=far,val_size=40,test_size=100`, split test):", "",
-                  paper_table(rows), "",
-                  f"Merged / initial: far (5–10 m) {far:.2f}, near (1–4 m) {near:.3f} (targets ≤ 0.75, ≤ 1.02); "
-                  f"refinement stage better in far bins {', '.join(map(str, wins)) or 'none'} "
-                  f"({len(wins)}/{len(FAR_BINS)})."]
+                  table, "",
+                  f"Merged / initial with the trial's policy: {ratios(t['merged'])}"
+                  + (f"; with the paper's 0.2 m / 5 m: {ratios(t['merged_paper'])}" if "merged_paper" in t else "")
+                  + f" (targets ≤ 0.75, ≤ 1.02); refinement stage better in far bins "
+                  f"{', '.join(map(str, wins)) or 'none'} ({len(wins)}/{len(FAR_BINS)})."]
     return "\n".join(lines)
 
 
