@@ -2,10 +2,11 @@ description: >
   The far-wall sweep (issue 11), sized for 2 CPU cores (one initial stage, then about 10 minutes a trial): ResNet-18
   + CPHC at 128x256 on 300 synthetic rooms, searching the refinement stage's nu, the corner
   weight lambda, the outward stretch range and the merge thresholds. Fixed settings are the
-  far-wall study's best variant (docs/farwall.md, "combo"): the refinement stage trains on
+  far-wall study's best variant (docs/farwall.md, "combo_long"): the refinement stage trains on
   rooms of which 40 % come from the far profile (far_frac, ours), with the floor term in
-  metres (floor_weight metric, ours) and a cosine schedule over 12 epochs ("combo_long":
-  twice the initial study's 6, the study's best three-seed result). Validation rooms are
+  metres (floor_weight metric, ours) and a cosine schedule over 12 epochs (twice the
+  first study's 6; over three seeds the merge's 5-10 m error is 0.55 +- 0.03 of the
+  initial stage's). Validation rooms are
   far-rich too (120 rooms, 40 % far), so the merge search and the refinement checkpoint see
   distant walls. The study's
   other winning option, warm-starting the refinement stage from the trial's initial stage
