@@ -50,6 +50,8 @@ from u2rle.train import TrainConfig, train  # noqa: E402
 
 ZIND_OPTIONS = "selection=all,require_flat_ceiling=false,val_fraction=0.15,test_fraction=0.35,split_seed=2"
 POLICY = MergePolicy(u_threshold=0.2, distance_threshold=5.0)
+# arms trained on synthetic rooms only; every other arm is a fine-tune on the training panoramas
+PRETRAIN_ARMS = ("procedural", "real", "anneal")
 
 
 def _depth_1_4(pset, policy: MergePolicy) -> float:
@@ -219,7 +221,9 @@ def main(argv: list[str] | None = None) -> int:
                     save()
                     print(f"[{ft} epoch {k}] held-out {s}", flush=True)
     if args.policy_on_train:
-        results["policy_on_train"] = _policy_on_train(out, zind, args.width)
+        seen = list(dict.fromkeys(q["arm"] for q in results["points"]))
+        arms_done = [a for a in PRETRAIN_ARMS if a in seen] + [a for a in seen if a not in PRETRAIN_ARMS]
+        results["policy_on_train"] = _policy_on_train(out, zind, args.width, arms_done)
     results["wall_s_this_run"] = time.perf_counter() - t_start
     save()
     if args.figures:
@@ -227,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _policy_on_train(out: Path, zind: str, width: int) -> dict[str, Any]:
+def _policy_on_train(out: Path, zind: str, width: int, arms: list[str]) -> dict[str, Any]:
     """Each arm's last models with the merge thresholds searched on the *training* rooms'
     panoramas (2D IoU), scored on the held-out rooms beside the paper's fixed policy.
 
@@ -238,7 +242,7 @@ def _policy_on_train(out: Path, zind: str, width: int) -> dict[str, Any]:
     from u2rle.merge import search_policy
 
     rows = {}
-    for arm in ("procedural", "real", "anneal", "finetune", "finetune_anneal"):
+    for arm in arms:
         ck = {st: out / arm / st / "last.pt" for st in ("initial", "refine")}
         if not all(p.is_file() for p in ck.values()):
             continue
@@ -404,7 +408,7 @@ def _markdown(results: dict[str, Any]) -> str:
                   "| merged, paper 0.2 m / 5 m % | initial % | refine % | depth err 1-4 m, searched (m) |",
                   "|---|---|---:|---:|---:|---:|---:|---:|"]
         for arm, r in pot.items():
-            note = " (trained on those panoramas)" if arm.startswith("finetune") else ""
+            note = "" if arm in PRETRAIN_ARMS else " (trained on those panoramas)"
             lines.append(f"| {arm}{note} | {r['policy']['u_threshold']:g} / {r['policy']['distance_threshold']:g} "
                          f"| {100 * r['merged_frac_searched']:.0f} % | {100 * r['iou2d_searched']:.1f} "
                          f"| {100 * r['iou2d_paper']:.1f} | {100 * r['iou2d_initial']:.1f} "
