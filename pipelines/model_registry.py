@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -40,7 +41,7 @@ from typing import Any
 
 from u2rle import __version__
 
-__all__ = ["ModelRef", "default_model_name", "package_trial", "save_model_folder", "log_trial_model",
+__all__ = ["ModelRef", "default_model_name", "prewarm", "package_trial", "save_model_folder", "log_trial_model",
            "register_sweep_best", "register_run_model", "register_variants", "resolve_model", "CHAMPION"]
 
 log = logging.getLogger(__name__)
@@ -141,17 +142,51 @@ def package_trial(trial_dir: str | Path, out_dir: str | Path, source: dict[str, 
                          configs, src)
 
 
-def _input_example(width: int = 256):
-    """One synthetic panorama as the model's input example (a base64 JPEG, camera height 1.6 m)."""
+@functools.lru_cache(maxsize=4)
+def _example_jpeg_b64(width: int) -> str:
+    """One synthetic panorama (room 0 of seed 0) as a base64 JPEG (rendered once a process)."""
     import cv2
-    import pandas as pd
 
     from u2rle.data.synthetic import open_synthetic
 
     img = open_synthetic(n=1, seed=0)[0].load_image(width)
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
     assert ok
-    return pd.DataFrame({"image": [base64.b64encode(buf.tobytes()).decode("ascii")], "camera_height_m": [1.6]})
+    return base64.b64encode(buf.tobytes()).decode("ascii")
+
+
+def _input_example(width: int = 256):
+    """One synthetic panorama as the model's input example (a base64 JPEG, camera height 1.6 m)."""
+    import pandas as pd
+
+    return pd.DataFrame({"image": [_example_jpeg_b64(width)], "camera_height_m": [1.6]})
+
+
+def prewarm() -> None:
+    """Do in advance, in this process, the once-a-process work of logging a model, so that
+    a registration that follows costs only its own work: importing MLflow's pyfunc flavour,
+    pandas and the served model's modules; rendering the input example; MLflow's map of
+    installed distributions (a scan of every installed package's metadata, ~1 s, that
+    MLflow builds on its first requirements check). The sweep calls it in a thread while
+    its trials run. Never raises: a failure here only means the registration does the work."""
+    try:
+        import mlflow.models  # noqa: F401
+        import mlflow.pyfunc  # noqa: F401
+        import pandas  # noqa: F401
+
+        import pipelines.served_model  # noqa: F401
+        import u2rle.predict  # noqa: F401
+
+        _example_jpeg_b64(256)
+        _requirements()
+        # MLflow's own cache of the installed distributions (module globals, private API:
+        # skipped quietly if a later MLflow renames them)
+        from mlflow.utils import requirements_utils as ru
+
+        getattr(ru, "_init_modules_to_packages_map", lambda: None)()
+        getattr(ru, "_init_packages_to_modules_map", lambda: None)()
+    except Exception as exc:  # noqa: BLE001 - an optimisation only
+        log.debug("model registration prewarm skipped: %s", exc)
 
 
 # One prediction's fields (``u2rle predict``'s JSON without ``image``; see
@@ -203,10 +238,8 @@ def _signature():
     return ModelSignature(inputs=inputs, outputs=_output_schema())
 
 
-def _requirements() -> list[str]:
-    """What the model needs beside the u2rle package itself, which it does not carry (serve
-    it with ``--env-manager local`` where u2rle is installed): the versions that packaged it,
-    without local labels (``2.13.0+cpu`` -> ``2.13.0``)."""
+@functools.lru_cache(maxsize=1)
+def _requirements_cached() -> tuple[str, ...]:
     from importlib.metadata import PackageNotFoundError, version
 
     out = []
@@ -215,13 +248,20 @@ def _requirements() -> list[str]:
             out.append(f"{dist}=={version(dist).split('+')[0]}")
         except PackageNotFoundError:
             continue
-    return out
+    return tuple(out)
+
+
+def _requirements() -> list[str]:
+    """What the model needs beside the u2rle package itself, which it does not carry (serve
+    it with ``--env-manager local`` where u2rle is installed): the versions that packaged it,
+    without local labels (``2.13.0+cpu`` -> ``2.13.0``)."""
+    return list(_requirements_cached())
 
 
 def _pyfunc_kwargs(package_dir: Path, work: Path) -> dict[str, Any]:
     from u2rle.model_package import read_package
 
-    pkg = read_package(package_dir)
+    pkg = read_package(package_dir, verify=False)  # written just now (its digests from these bytes)
     code = work / CODE_FILE
     code.write_text(_MODEL_CODE.format(version=__version__, revision=pkg.code_revision))
     example = _input_example()

@@ -657,10 +657,20 @@ def _init_ray(address: str | None, num_cpus: int | None, verbose: int = 1) -> bo
 
 def _shutdown_ray_in_background() -> threading.Thread:
     """``ray.shutdown()`` in a thread (join it before returning): stopping the local Ray
-    processes (~1.2 s) overlaps the champion's registration (~2.5 s)."""
+    processes (~1.1 s) overlaps logging the results and registering the champion."""
     import ray
 
     t = threading.Thread(target=ray.shutdown, name="u2rle-ray-shutdown", daemon=True)
+    t.start()
+    return t
+
+
+def _prewarm_registration_in_background() -> threading.Thread:
+    """:func:`pipelines.model_registry.prewarm` in a daemon thread (nothing waits for it:
+    a registration that starts first simply does the same work itself)."""
+    from pipelines.model_registry import prewarm
+
+    t = threading.Thread(target=prewarm, name="u2rle-registry-prewarm", daemon=True)
     t.start()
     return t
 
@@ -839,6 +849,9 @@ def run_sweep(
                     failure_config=tune.FailureConfig(max_failures=space.failure.max_failures),
                     verbose=tune_verbose, **sync),
             )
+        registering = register_model and not trial_fn
+        if registering:  # the driver waits while the trials run: do the registration's imports meanwhile
+            _prewarm_registration_in_background()
         with _tune_output(verbose):
             grid = tuner.fit()
         if stop.signum is not None or stop.reason is not None or _stopped_trials(grid):
@@ -856,6 +869,10 @@ def run_sweep(
         test_metrics: dict[str, Any] = {}
         if best_trial_id and trial_fn:
             evaluate_test = False  # a stub trial has no stages to score on test
+        if best_trial_id and evaluate_test:  # the last use of Ray
+            test_metrics = _evaluate_on_test(sweep_dir / "trials" / best_trial_id, space, base)
+        if started_ray:  # nothing below needs Ray: stop it while the results are logged and registered
+            ray_stopping = _shutdown_ray_in_background()
         if best_trial_id:
             best_run = _trial_run_id(tracker, best_trial_id, parent_id)
             tracker.set_tags(parent_id, {"u2rle.best_trial_id": best_trial_id,
@@ -866,17 +883,14 @@ def run_sweep(
             tracker.log_params(parent_id, params)
             tracker.log_metrics(parent_id, {k: v for k, v in best_metrics.items()
                                             if k.startswith(("val/", "val_initial/", "val_refine/", "objective"))})
-            if evaluate_test:
-                test_metrics = _evaluate_on_test(sweep_dir / "trials" / best_trial_id, space, base)
+            if test_metrics:
                 tracker.log_metrics(parent_id, test_metrics)
             trial_dir = sweep_dir / "trials" / best_trial_id
             tracker.log_artifacts(parent_id, [trial_dir / "merge_search.json", trial_dir / "policy_search.json",
                                               trial_dir / "policy_heatmap.png",
                                               trial_dir / "depth_error.png", trial_dir / "table.md"], "best_trial")
-        if started_ray:  # nothing below needs Ray: stop it while the champion is registered
-            ray_stopping = _shutdown_ray_in_background()
         model_uri = None
-        if best_trial_id and register_model and not trial_fn:  # the best trial as a model, alias champion
+        if best_trial_id and registering:  # the best trial as a model, alias champion
             from pipelines.model_registry import register_sweep_best
 
             _pull_trial(base, best_trial_id, with_stages=True)  # its stages on this node (bucket storage)

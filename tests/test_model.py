@@ -563,3 +563,34 @@ def test_mean_height_is_mean_to_the_bit():
         y = x.to(dt).contiguous(memory_format=torch.channels_last)
         assert mean_height(y).dtype == dt
         assert torch.equal(mean_height(y), y.mean(dim=2)), dt
+
+
+@pytest.mark.parametrize("compression,rnn", [("cphc", "lstm"), ("hcm", "none")])
+def test_checkpoint_loads_with_its_own_tensors_and_the_same_outputs(tmp_path, compression, rnn) -> None:
+    # model_from_checkpoint must give back the saved network exactly (BatchNorm statistics,
+    # LSTM weights), with the constant buffers in place, and refuse a checkpoint lacking a weight.
+    from u2rle.train import model_from_checkpoint
+
+    torch.manual_seed(3)
+    saved = build_model(backbone="resnet18", compression=compression, rnn=rnn, rnn_hidden=32).eval()
+    with torch.no_grad():  # BatchNorm statistics that differ from a fresh model's
+        for m in saved.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.1, 0.1)
+                m.running_var.uniform_(0.5, 1.5)
+    torch.save({"state_dict": saved.state_dict(), "model_config": dataclasses.asdict(saved.config)},
+               tmp_path / "m.pt")
+    loaded, _ = model_from_checkpoint(tmp_path / "m.pt")
+    tensors = [*loaded.parameters(), *loaded.buffers()]
+    assert tensors and all(t.device.type == "cpu" and not t.is_meta for t in tensors)
+    torch.testing.assert_close(loaded.pixel_mean, saved.pixel_mean, rtol=0, atol=0)
+    x = _images(2, 64, seed=4)
+    with torch.no_grad():
+        want, got = saved(x), loaded(x)
+    for k, v in want.items():
+        assert torch.equal(got[k], v), k
+    sd = saved.state_dict()
+    sd.pop(next(k for k in sd if k.startswith("heads")))
+    torch.save({"state_dict": sd, "model_config": dataclasses.asdict(saved.config)}, tmp_path / "short.pt")
+    with pytest.raises(ValueError, match=r"short\.pt: weights do not match"):
+        model_from_checkpoint(tmp_path / "short.pt")
