@@ -1,7 +1,7 @@
 """Pipeline cases: sweep overhead through Ray Tune + MLflow, and the stage cache's saving
 on the ablation grid (one process per case; ``run_all.py`` runs them).
 
-    python benchmarks/bench_sweep.py overhead [--trials 4] [--marginal 12]
+    python benchmarks/bench_sweep.py overhead [--trials 4] [--repeats 3] [--marginal 12]
     python benchmarks/bench_sweep.py cache_saving [--seeds 0,1]
 
 Overhead per trial = (sweep wall time - the trials' own time) / K, with trials run one at a
@@ -131,9 +131,15 @@ def case_overhead(args) -> list[dict]:
         t0 = time.perf_counter()
         prepare_sqlite_store(f"sqlite:///{tmp}/warm.db")
         store_s = time.perf_counter() - t0
-    wall, own, profile = _one_sweep(args.trials)
+    # the K-trial sweep ``--repeats`` times, one after another: its median overhead is the
+    # record (Ray's start and the first trial process vary by ~1 s from run to run here)
+    runs = [_one_sweep(args.trials) for _ in range(args.repeats)]
+    overheads = [w - sum(o) for w, o, _ in runs]
+    wall, own, profile = runs[sorted(range(len(runs)), key=overheads.__getitem__)[len(runs) // 2]]
     k = len(own)
     cfg = {"trials": k, "concurrency": 1, "tracking": "sqlite (driver-side MLflow)", "searcher": "grid",
+           "repeats": len(runs), "overhead_s_per_trial_each_run": [round(v / k, 3) for v in overheads],
+           "value_is": "the median run's (wall - trials' own time) / trials",
            "includes": "ray.init/shutdown, Tune scheduling, trial processes, MLflow parent+child runs, artifacts, "
                        "registering the best trial's model",
            "sweep_wall_s": wall, "trials_own_s": sum(own),
@@ -182,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("case", choices=["overhead", "cache_saving"])
     ap.add_argument("--trials", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=3, help="K-trial sweeps to run; the median is recorded")
     ap.add_argument("--marginal", type=int, default=0,
                     help="also run a sweep of this many trials (fixed vs marginal cost)")
     ap.add_argument("--seeds", default="0,1")
