@@ -16,7 +16,10 @@ The protocol (docs/appearance.md):
 3. ``anneal`` (``--anneal-epochs E``): both stages of the ``real`` arm's last epoch trained
    ``E`` more epochs on the same data with the learning rate decaying to zero (cosine, fresh
    Adam state): the constant-rate arm's end point, cooled down. Scored once, at its end.
-4. ``finetune``: both stages of the ``real`` arm's last epoch (or of ``--ft-from anneal``)
+4. ``mix`` (``--mix-repeat R``): as ``anneal``, on the real arm's synthetic rooms plus ``R``
+   copies of the training rooms' real panoramas a pass (each copy its own augmentation
+   draws): real images in every epoch beside the synthetic ones, instead of after them.
+5. ``finetune``: both stages of the ``real`` arm's last epoch (or of ``--ft-from anneal``)
    fine-tuned on the training rooms' panos (photometric augmentation on), scored after each
    epoch.
 
@@ -98,7 +101,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--ratio", type=float, default=0.8, help="appearance_ratio of the real arm")
     ap.add_argument("--arms", default="procedural,real,finetune",
-                    help="comma-separated: procedural, real, anneal, finetune")
+                    help="comma-separated: procedural, real, anneal, mix, finetune")
+    ap.add_argument("--mix-repeat", type=int, default=17,
+                    help="copies of the training rooms' real panoramas per epoch in the mix arm")
     ap.add_argument("--anneal-epochs", type=int, default=3,
                     help="epochs of the anneal arm (cosine decay from --lr to 0, from the real arm's end)")
     ap.add_argument("--ft-from", default="real", choices=["real", "anneal"],
@@ -177,26 +182,33 @@ def main(argv: list[str] | None = None) -> int:
                 results["points"].append({"arm": arm, "epoch": k, "samples_seen": 2 * k * args.n, **s})
                 save()
                 print(f"[{arm} epoch {k}] held-out {s}", flush=True)
-    if "anneal" in arms:
+    # anneal: the real arm's end cooled down on its own data; mix: the same on its data plus
+    # --mix-repeat copies of the training rooms' real panoramas (never the held-out rooms)
+    anneal_data = {"anneal": specs["real"], "mix": f"{specs['real']} + {args.mix_repeat}*{zind}"}
+    for arm in ("anneal", "mix"):
+        if arm not in arms:
+            continue
         start = {st: out / "real" / st / "last.pt" for st in ("initial", "refine")}
         if not all(p.is_file() for p in start.values()):
-            print("anneal: the real arm has not run; skipped", flush=True)
-        else:
-            real_epochs = _epochs_done(start["initial"])
-            ck = {}
-            for stage in ("initial", "refine"):
-                cfg = _stage_cfg(stage, specs["real"], args, args.anneal_epochs, args.lr, args.batch,
-                                 init=str(start[stage]), schedule="cosine")
-                t0 = time.perf_counter()
-                ck[stage] = train(cfg, out / "anneal" / stage, progress=False, resume=True).last_checkpoint
-                print(f"[anneal {stage}] {time.perf_counter() - t0:.0f}s", flush=True)
-            if ("anneal", args.anneal_epochs) not in done:
-                s = _score(ck["initial"], ck["refine"], zind, out / "pred-cache", args.width)
-                results["points"].append({"arm": "anneal", "epoch": args.anneal_epochs, "from_arm": "real",
-                                          "from_real_epoch": real_epochs,
-                                          "samples_seen": 2 * (real_epochs + args.anneal_epochs) * args.n, **s})
-                save()
-                print(f"[anneal] held-out {s}", flush=True)
+            print(f"{arm}: the real arm has not run; skipped", flush=True)
+            continue
+        real_epochs = _epochs_done(start["initial"])
+        ck = {}
+        for stage in ("initial", "refine"):
+            cfg = _stage_cfg(stage, anneal_data[arm], args, args.anneal_epochs, args.lr, args.batch,
+                             init=str(start[stage]), schedule="cosine")
+            t0 = time.perf_counter()
+            ck[stage] = train(cfg, out / arm / stage, progress=False, resume=True).last_checkpoint
+            print(f"[{arm} {stage}] {time.perf_counter() - t0:.0f}s", flush=True)
+        if (arm, args.anneal_epochs) not in done:
+            per_epoch = len(open_spec(anneal_data[arm], split="train"))
+            s = _score(ck["initial"], ck["refine"], zind, out / "pred-cache", args.width)
+            results["points"].append({"arm": arm, "epoch": args.anneal_epochs, "from_arm": "real",
+                                      "from_real_epoch": real_epochs, "data": anneal_data[arm],
+                                      "samples_seen": 2 * (real_epochs * args.n + args.anneal_epochs * per_epoch),
+                                      **s})
+            save()
+            print(f"[{arm}] held-out {s}", flush=True)
     if "finetune" in arms:
         ft = args.ft_name
         start = {st: out / args.ft_from / st / "last.pt" for st in ("initial", "refine")}

@@ -2,18 +2,28 @@
 
 >>> train = open_dataset("synthetic", n=100, seed=0, split="train")
 >>> floor_lat, ceil_lat, depth_m = train[0].columns(1024)
+
+A data spec may also mix datasets: parts joined by ``" + "`` (spaces around the plus),
+each optionally repeated ``N*`` times per pass, e.g.
+``synthetic:n=500,seed=0 + 17*zind:/data/zind_sample,selection=all``: 500 synthetic rooms
+and 17 copies of the real panoramas in one training set (each copy gets its own
+augmentation draws, which depend on the item's index). Options such as ``split`` apply to
+every part. A ``+`` without spaces (``appearance_rooms=a+b``) is part of an option value.
 """
 
 from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Sequence
+import bisect
+import re
 from pathlib import Path
 from typing import Any
 
 from u2rle.data.sample import LayoutSample, read_panorama, resize_panorama
 
-__all__ = ["LayoutSample", "SampleList", "open_dataset", "parse_data_spec", "read_panorama", "resize_panorama"]
+__all__ = ["LayoutSample", "SampleList", "MixedSamples", "open_dataset", "parse_data_spec", "split_mix",
+           "read_panorama", "resize_panorama"]
 
 DATASETS = ("zind", "horizonnet", "synthetic")
 SPLITS = ("train", "val", "test")
@@ -50,6 +60,65 @@ class SampleList(Sequence[LayoutSample]):
         skipped = self.skipped
         extra = f", skipped={dict(skipped)}" if skipped else ""
         return f"{type(self).__name__}({self.description or 'samples'}: {len(self)}{extra})"
+
+
+class MixedSamples(SampleList):
+    """Several sample sequences, each repeated a whole number of times, as one sequence.
+
+    Lazy: item ``i`` is looked up in its part when asked for (a synthetic part renders on
+    demand as before). Parts keep their order; part ``k`` with ``n_k`` samples and
+    ``repeat_k`` copies holds the indices ``[start_k, start_k + repeat_k * n_k)``, copy
+    ``c`` of sample ``j`` at ``start_k + c * n_k + j``.
+    """
+
+    def __init__(self, parts: Sequence[tuple[Sequence[LayoutSample], int]], description: str = "") -> None:
+        self.parts = [(p, int(r)) for p, r in parts]
+        for _, r in self.parts:
+            if r < 1:
+                raise ValueError(f"a mixed dataset's part repeat must be >= 1, got {r}")
+        sizes = [len(p) * r for p, r in self.parts]
+        self._starts = [sum(sizes[:k]) for k in range(len(sizes))]
+        self._len = sum(sizes)
+        skipped = [item for p, _ in self.parts for item in getattr(p, "skipped_items", [])]
+        super().__init__((), skipped, description)
+        rooms = [r for p, _ in self.parts for r in getattr(p, "appearance_rooms", ())]
+        self.appearance_rooms = tuple(dict.fromkeys(rooms))  # the parts' appearance sources' rooms
+
+    def __len__(self) -> int:
+        return self._len
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """``(part, index within that part)`` of item ``index``."""
+        if not -self._len <= index < self._len:
+            raise IndexError(f"index {index} out of range for {self._len} samples")
+        index %= self._len
+        k = bisect.bisect_right(self._starts, index) - 1
+        while len(self.parts[k][0]) == 0:  # an empty part holds no index: the next one does
+            k += 1
+        return k, (index - self._starts[k]) % len(self.parts[k][0])
+
+    def __getitem__(self, index):  # type: ignore[override]
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(len(self)))]
+        k, j = self.locate(index)
+        return self.parts[k][0][j]
+
+
+_REPEAT = re.compile(r"^\s*(\d+)\s*\*\s*(\S.*)$")
+
+
+def split_mix(spec: str) -> list[tuple[int, str]]:
+    """The parts of a data spec as ``[(repeat, spec), ...]`` (one part when it is not a mix)."""
+    out = []
+    for part in spec.split(" + "):
+        m = _REPEAT.match(part)
+        repeat, sub = (int(m.group(1)), m.group(2).strip()) if m else (1, part.strip())
+        if not sub:
+            raise ValueError(f"data spec {spec!r}: an empty part")
+        if repeat < 1:
+            raise ValueError(f"data spec {spec!r}: part {part.strip()!r} repeats {repeat} times; use 1 or more")
+        out.append((repeat, sub))
+    return out
 
 
 def open_dataset(name: str, root: str | Path | None = None, **options: Any) -> Sequence[LayoutSample]:
@@ -125,7 +194,17 @@ def parse_data_spec(spec: str) -> tuple[str, Path | None, dict[str, Any]]:
 
 
 def open_spec(spec: str, **overrides: Any) -> Sequence[LayoutSample]:
-    """Open a dataset from a data spec string, with extra options (e.g. ``split``)."""
+    """Open a dataset from a data spec string, with extra options (e.g. ``split``).
+
+    A mix (parts joined by ``" + "``, see the module docstring) opens every part with the
+    same ``overrides`` and returns a :class:`MixedSamples`.
+    """
+    parts = split_mix(spec)
+    if len(parts) > 1:
+        return MixedSamples([(open_spec(sub, **overrides), r) for r, sub in parts],
+                            description=" + ".join(f"{r}*{sub}" if r > 1 else sub for r, sub in parts))
+    if parts[0][0] != 1:
+        return MixedSamples([(open_spec(parts[0][1], **overrides), parts[0][0])], description=spec.strip())
     name, root, options = parse_data_spec(spec)
     options.update(overrides)
     return open_dataset(name, root, **options)
