@@ -45,7 +45,7 @@ from typing import Any
 
 from pipelines.storage import LeaseClaim, ObjectStore, lease_seconds, local_mirror, parse_storage
 from u2rle.config import to_dict
-from u2rle.data import parse_data_spec
+from u2rle.data import parse_data_spec, split_mix
 from u2rle.fileutil import file_digest
 from u2rle.train import TrainConfig, TrainResult, train
 
@@ -74,14 +74,16 @@ def code_fingerprint() -> str:
 
 def data_fingerprint(spec: str) -> str:
     """Identify a dataset: the spec itself for synthetic data (it is deterministic), plus
-    the names, sizes and modification times of the annotation files for folder datasets."""
-    name, root, _ = parse_data_spec(spec)
+    the names, sizes and modification times of the annotation files for folder datasets
+    (of every part of a mixed spec)."""
     h = hashlib.sha256(spec.encode())
-    if root is not None and root.exists():
-        pattern = "zind_data.json" if name == "zind" else "*.txt"
-        for f in sorted(root.rglob(pattern)):
-            st = f.stat()
-            h.update(f"{f.relative_to(root)}:{st.st_size}:{int(st.st_mtime)}".encode())
+    for _, part in split_mix(spec):
+        name, root, _ = parse_data_spec(part)
+        if root is not None and root.exists():
+            pattern = "zind_data.json" if name == "zind" else "*.txt"
+            for f in sorted(root.rglob(pattern)):
+                st = f.stat()
+                h.update(f"{f.relative_to(root)}:{st.st_size}:{int(st.st_mtime)}".encode())
     return h.hexdigest()[:16]
 
 

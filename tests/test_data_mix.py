@@ -45,3 +45,22 @@ def test_a_single_repeated_part_is_a_mix_and_repeat_must_be_positive():
     assert [s.name for s in twice] == [s.name for s in one] * 2
     with pytest.raises(ValueError, match="repeat must be >= 1"):
         MixedSamples([(one, 0)])
+
+
+def test_the_stage_cache_fingerprints_every_part_of_a_mix(tmp_path):
+    # a changed annotation file in the mix's folder part must change the key of a stage
+    # trained on the mix (the spec text alone would not)
+    import os
+
+    from pipelines.stage_cache import data_fingerprint
+
+    folder = tmp_path / "pano"
+    (folder / "label_cor").mkdir(parents=True)
+    label = folder / "label_cor" / "a.txt"
+    label.write_text("1 2\n")
+    spec = f"{SYN} + 2*horizonnet:{folder}"
+    before = data_fingerprint(spec)
+    assert data_fingerprint(spec) == before
+    label.write_text("1 2\n3 4\n")
+    os.utime(label, (1_000_000_000, 1_000_000_000))
+    assert data_fingerprint(spec) != before
