@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from u2rle.config import from_dict  # noqa: E402
+from u2rle.config import from_dict, to_dict  # noqa: E402
 from u2rle.data import open_spec  # noqa: E402
 from u2rle.data.appearance import check_disjoint, rooms_of  # noqa: E402
 from u2rle.evaluate import cached_predictions  # noqa: E402
@@ -101,11 +101,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--ratio", type=float, default=0.8, help="appearance_ratio of the real arm")
     ap.add_argument("--arms", default="procedural,real,finetune",
-                    help="comma-separated: procedural, real, anneal, mix, finetune")
+                    help="comma-separated: procedural, real, anneal, mix, hires, finetune")
     ap.add_argument("--mix-repeat", type=int, default=17,
                     help="copies of the training rooms' real panoramas per epoch in the mix arm")
     ap.add_argument("--anneal-epochs", type=int, default=3,
                     help="epochs of the anneal arm (cosine decay from --lr to 0, from the real arm's end)")
+    ap.add_argument("--hires-width", type=int, default=1024, help="width of the hires arm (a refinement stage)")
+    ap.add_argument("--hires-epochs", type=int, default=5,
+                    help="epochs of the hires arm, cosine from --lr to 0 (from random weights)")
     ap.add_argument("--ft-from", default="real", choices=["real", "anneal"],
                     help="the arm whose last weights the fine-tune starts from")
     ap.add_argument("--ft-name", default="finetune",
@@ -209,6 +212,21 @@ def main(argv: list[str] | None = None) -> int:
                                       **s})
             save()
             print(f"[{arm}] held-out {s}", flush=True)
+    if "hires" in arms:  # what 512x1024 buys a stage in the same wall-clock budget
+        cfg = _stage_cfg("refine", specs["real"], args, args.hires_epochs, args.lr, args.batch, schedule="cosine")
+        cfg = from_dict(TrainConfig, {**to_dict(cfg), "width": args.hires_width}, "real_rooms hires")
+        t0 = time.perf_counter()
+        r = train(cfg, out / "hires" / "refine", progress=False, resume=True)
+        print(f"[hires refine] {time.perf_counter() - t0:.0f}s", flush=True)
+        results["hires"] = {"width": args.hires_width, "epochs": args.hires_epochs, "stage": "refine",
+                            "samples_seen": args.hires_epochs * args.n, "schedule": "cosine",
+                            "train_s": _train_seconds(out / "hires" / "refine"),
+                            **_score_stage(r.last_checkpoint, zind, args.hires_width)}
+        ann_ref = out / "anneal" / "refine" / "last.pt"
+        if ann_ref.is_file():  # the same measures of the best refinement stage at --width
+            results["hires"]["anneal_refine"] = _score_stage(ann_ref, zind, args.width)
+        save()
+        print(f"[hires] held-out {results['hires']}", flush=True)
     if "finetune" in arms:
         ft = args.ft_name
         start = {st: out / args.ft_from / st / "last.pt" for st in ("initial", "refine")}
@@ -275,6 +293,31 @@ def _policy_on_train(out: Path, zind: str, width: int, arms: list[str]) -> dict[
                          test.init_floor_lat, test.init_sigma_lat, test.camera_height_m).mean())}
         print(f"[policy on train rooms] {arm}: {rows[arm]}", flush=True)
     return rows
+
+
+def _score_stage(checkpoint: Path, zind: str, width: int) -> dict[str, float]:
+    """One stage alone on the held-out rooms: its own floor boundary's 2D IoU and depth
+    error over columns 1-4 m away (what the merged score cannot show when the two stages
+    were trained at different widths)."""
+    from u2rle import geometry
+    from u2rle.inference import evaluate_model
+    from u2rle.train import model_from_checkpoint
+
+    model, _ = model_from_checkpoint(checkpoint)
+    samples = open_spec(zind, split="test")
+    metrics, outs = evaluate_model(model, samples, width, batch_size=2, return_outputs=True)
+    gt = np.stack([s.columns(width)[2] for s in samples])
+    h = np.array([s.camera_height_m for s in samples])[:, None]
+    pred = np.clip(geometry.floor_lat_to_depth(outs["floor"], h), 1e-3, 50.0)
+    sel = np.isfinite(gt) & (gt >= 1.0) & (gt < 4.0)
+    return {"iou2d": float(metrics["iou2d"]), "depth_err_1_4m": float(np.abs(pred - gt)[sel].mean()),
+            "depth_err_mean": float(metrics["depth_err_mean"]), "n_panos": len(samples)}
+
+
+def _train_seconds(run_dir: Path) -> float:
+    """Training wall time of a run folder (its epochs' train and validation seconds)."""
+    epochs = json.loads((run_dir / "metrics.json").read_text())["epochs"]
+    return float(sum(e.get("time/train_s", 0.0) + e.get("time/val_s", 0.0) for e in epochs))
 
 
 def _epochs_done(checkpoint: Path) -> int:
@@ -425,6 +468,24 @@ def _markdown(results: dict[str, Any]) -> str:
                          f"| {100 * r['merged_frac_searched']:.0f} % | {100 * r['iou2d_searched']:.1f} "
                          f"| {100 * r['iou2d_paper']:.1f} | {100 * r['iou2d_initial']:.1f} "
                          f"| {100 * r['iou2d_refine']:.1f} | {r['depth_err_1_4m_searched']:.3f} |")
+    hi = results.get("hires")
+    if hi:
+        same = next((q for q in results["points"] if q["arm"] == "real" and q["epoch"] == hi["epochs"]), None)
+        lines += ["", f"Resolution: a refinement stage trained at {hi['width'] // 2}x{hi['width']} from random "
+                  f"weights, {hi['epochs']} epochs of {hi['samples_seen'] // hi['epochs']} rooms, learning rate "
+                  f"cosine to 0, {hi['train_s'] / 60:.0f} min of training; scored alone on the held-out rooms:", "",
+                  "| refinement stage | rooms seen | 2D IoU % | depth err 1-4 m (m) |", "|---|---:|---:|---:|",
+                  f"| {hi['width'] // 2}x{hi['width']}, cosine | {hi['samples_seen']} | {100 * hi['iou2d']:.1f} "
+                  f"| {hi['depth_err_1_4m']:.3f} |"]
+        if same:
+            lines.append(f"| {p['width'] // 2}x{p['width']} (real arm, constant rate), same rooms seen "
+                         f"| {same['samples_seen'] // 2} | {100 * same['iou2d_refine']:.1f} | - |")
+        ann = next((q for q in results["points"] if q["arm"] == "anneal"), None)
+        if ann:
+            lines.append(f"| {p['width'] // 2}x{p['width']}, {ann['from_real_epoch']} epochs at a constant rate + "
+                         f"{ann['epoch']} cosine (the anneal arm) | {ann['samples_seen'] // 2} "
+                         f"| {100 * ann['iou2d_refine']:.1f} "
+                         f"| {hi['anneal_refine']['depth_err_1_4m'] if 'anneal_refine' in hi else float('nan'):.3f} |")
     return "\n".join(lines) + "\n"
 
 
