@@ -117,6 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy-on-train", action="store_true",
                     help="also score each arm's last models with merge thresholds searched (objective iou2d) on "
                          "the training rooms' real panoramas: never on the held-out rooms")
+    ap.add_argument("--inference-study", metavar="ARM",
+                    help="score ARM's last models with test-time augmentation and with the fitted floor plan "
+                         "(thresholds searched on the training rooms)")
     ap.add_argument("--figures", type=int, default=0, metavar="K",
                     help="after training (or with --report-only): the floor lines of the first K held-out "
                          "panoramas against their annotation (floor_lines.png, no image pixels), and "
@@ -254,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
         seen = list(dict.fromkeys(q["arm"] for q in results["points"]))
         arms_done = [a for a in PRETRAIN_ARMS if a in seen] + [a for a in seen if a not in PRETRAIN_ARMS]
         results["policy_on_train"] = _policy_on_train(out, zind, args.width, arms_done)
+    if args.inference_study:
+        results["inference_study"] = _inference_study(out, zind, args.width, args.inference_study)
     results["wall_s_this_run"] = time.perf_counter() - t_start
     save()
     if args.figures:
@@ -292,6 +297,80 @@ def _policy_on_train(out: Path, zind: str, width: int, arms: list[str]) -> dict[
                      "merged_frac_searched": float(search.policy.merge_mask(
                          test.init_floor_lat, test.init_sigma_lat, test.camera_height_m).mean())}
         print(f"[policy on train rooms] {arm}: {rows[arm]}", flush=True)
+    return rows
+
+
+class _Averaged:
+    """A stage averaged over transformed copies of its input (test-time augmentation):
+    ``"f"`` mirrors the panorama left-right, ``"r"`` turns it half a turn; each copy's
+    per-column outputs are transformed back before the mean."""
+
+    def __init__(self, model, modes: tuple[str, ...]) -> None:
+        self.model, self.modes = model, modes
+
+    def __getattr__(self, name: str):
+        return getattr(self.model, name)
+
+    def __call__(self, x):
+        w = x.shape[-1]
+        total = None
+        for mode in self.modes:
+            xi = x.flip(-1) if "f" in mode else x
+            xi = xi.roll(w // 2, -1) if "r" in mode else xi
+            out = {}
+            for k, v in self.model(xi).items():
+                v = v.roll(-(w // 2), -1) if "r" in mode else v
+                out[k] = v.flip(-1) if "f" in mode else v
+            total = out if total is None else {k: total[k] + out[k] for k in total}
+        return {k: v / len(self.modes) for k, v in total.items()}
+
+
+def _inference_study(out: Path, zind: str, width: int, arm: str) -> dict[str, Any]:
+    """Inference-side variants of one arm's last models on the held-out rooms, each with
+    its merge thresholds searched on the training rooms (2D IoU): test-time augmentation
+    (mirror, half turn, both), and the fitted floor plan (:mod:`u2rle.floorplan`, with and
+    without the corner head and Manhattan snapping) in place of the per-column polygon."""
+    from u2rle.floorplan import floor_plan
+    from u2rle.inference import gt_polygons, predict_dataset, run_stage
+    from u2rle.merge import search_policy
+    from u2rle.metrics import iou_2d
+    from u2rle.train import model_from_checkpoint
+
+    ck = {st: out / arm / st / "last.pt" for st in ("initial", "refine")}
+    init, ref = (model_from_checkpoint(ck[st])[0] for st in ("initial", "refine"))
+    test, train_set = open_spec(zind, split="test"), open_spec(zind, split="train")
+    rows: dict[str, Any] = {"arm": arm, "tta": {}, "polygon": {}}
+    for modes in (("i",), ("i", "f"), ("i", "r"), ("i", "f", "r", "fr")):
+        a, b = _Averaged(init, modes), _Averaged(ref, modes)
+        policy = search_policy(predict_dataset(a, train_set, width, b, batch_size=4), objective="iou2d").policy
+        rep = evaluate_predictions(predict_dataset(a, test, width, b, batch_size=4), policy)
+        rows["tta"]["+".join(modes)] = {"policy": policy.to_dict(), "iou2d_merged": float(rep["merged"]["iou2d"]),
+                                        "iou2d_initial": float(rep["initial"]["iou2d"]),
+                                        "iou2d_refine": float(rep["refine"]["iou2d"])}
+    policy = MergePolicy.from_dict(rows["tta"]["i"]["policy"])
+    oi, _ = run_stage(init, test, width, 4)
+    orf, _ = run_stage(ref, test, width, 4)
+    h = np.array([s.camera_height_m for s in test])
+    gts = gt_polygons(test)
+    merged, _ = policy.apply(oi["floor"], orf["floor"], oi["sigma"], h)
+    from u2rle.metrics import star_polygon
+
+    for name, floor, corner, sigma in (("merged", merged, oi.get("corner"), oi["sigma"]),
+                                       ("refine", orf["floor"], orf.get("corner"), None)):
+        for variant, kw in (("per-column polygon", None), ("floor plan", {}), ("floor plan + corners", {"c": 1}),
+                            ("floor plan, Manhattan", {"manhattan": True}),
+                            ("floor plan + corners, Manhattan", {"c": 1, "manhattan": True})):
+            ious = []
+            for i in range(len(test)):
+                if kw is None:
+                    poly = star_polygon(floor[i], h[i])
+                else:
+                    plan = floor_plan(floor[i], h[i], corner=corner[i] if kw.get("c") and corner is not None else None,
+                                      sigma=None if sigma is None else sigma[i], manhattan=kw.get("manhattan", False))
+                    poly = plan.vertices_m
+                ious.append(iou_2d(poly, gts[i]))
+            rows["polygon"][f"{name}: {variant}"] = float(np.mean(ious))
+    print(f"[inference study] {rows}", flush=True)
     return rows
 
 
@@ -468,6 +547,17 @@ def _markdown(results: dict[str, Any]) -> str:
                          f"| {100 * r['merged_frac_searched']:.0f} % | {100 * r['iou2d_searched']:.1f} "
                          f"| {100 * r['iou2d_paper']:.1f} | {100 * r['iou2d_initial']:.1f} "
                          f"| {100 * r['iou2d_refine']:.1f} | {r['depth_err_1_4m_searched']:.3f} |")
+    st = results.get("inference_study")
+    if st:
+        lines += ["", f"Inference-side variants of the {st['arm']} arm's last models (thresholds searched on the "
+                  "training rooms for each), held-out rooms, 2D IoU %:", "",
+                  "| test-time augmentation | merged | initial | refine |", "|---|---:|---:|---:|"]
+        names = {"i": "none", "i+f": "mirror", "i+r": "half turn", "i+f+r+fr": "mirror and half turn (4 passes)"}
+        for k, r in st["tta"].items():
+            lines.append(f"| {names.get(k, k)} | {100 * r['iou2d_merged']:.1f} | {100 * r['iou2d_initial']:.1f} "
+                         f"| {100 * r['iou2d_refine']:.1f} |")
+        lines += ["", "| polygon scored (no test-time augmentation) | 2D IoU % |", "|---|---:|"]
+        lines += [f"| {k} | {100 * v:.1f} |" for k, v in st["polygon"].items()]
     hi = results.get("hires")
     if hi:
         same = next((q for q in results["points"] if q["arm"] == "real" and q["epoch"] == hi["epochs"]), None)

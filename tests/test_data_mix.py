@@ -21,7 +21,8 @@ def test_split_mix_reads_parts_and_repeats():
 
 
 def test_mixed_samples_index_every_copy_of_every_part_in_order(zind_root):
-    zind = f"zind:{zind_root},selection=all,require_flat_ceiling=false,val_fraction=0.15,test_fraction=0.35,split_seed=2"
+    zind = (f"zind:{zind_root},selection=all,require_flat_ceiling=false,val_fraction=0.15,test_fraction=0.35,"
+            "split_seed=2")
     syn = open_spec(SYN, split="train")
     real = open_spec(zind, split="train")
     mix = open_spec(f"{SYN} + 3*{zind}", split="train")  # the split reaches every part

@@ -13,10 +13,10 @@ every part. A ``+`` without spaces (``appearance_rooms=a+b``) is part of an opti
 
 from __future__ import annotations
 
-from collections import Counter
-from collections.abc import Sequence
 import bisect
 import re
+from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
