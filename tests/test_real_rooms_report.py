@@ -1,0 +1,72 @@
+"""benchmarks/real_rooms.py's pieces that do not train: test-time averaging and the report."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def rr():
+    spec = importlib.util.spec_from_file_location("real_rooms_bench", ROOT / "benchmarks" / "real_rooms.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+class _PerColumn(torch.nn.Module):
+    """Each output column a function of its own image column only (as a per-column layout
+    should be, up to the receptive field): averaging over mirrored and turned copies must
+    give back exactly the plain outputs."""
+
+    def forward(self, x):
+        col = x.mean(dim=(1, 2))  # (B, W)
+        return {"floor": -0.5 - col ** 2, "sigma": 0.1 + col}
+
+
+class _Skewed(torch.nn.Module):
+    """Depends on where a column is: the averaged output differs from the plain one."""
+
+    def forward(self, x):
+        w = x.shape[-1]
+        return {"floor": x.mean(dim=(1, 2)) + torch.arange(w, dtype=x.dtype)}
+
+
+def test_averaging_undoes_each_transform_exactly(rr):
+    x = torch.rand(2, 3, 8, 16)
+    plain = _PerColumn()(x)
+    for modes in (("i",), ("i", "f"), ("i", "r"), ("i", "f", "r", "fr")):
+        got = rr._Averaged(_PerColumn(), modes)(x)
+        for k, v in plain.items():
+            torch.testing.assert_close(got[k], v)
+    skew = rr._Averaged(_Skewed(), ("i", "f"))(x)["floor"]
+    # mirrored copy: column j sees position W-1-j; the mean of j and W-1-j is (W-1)/2
+    torch.testing.assert_close(skew, x.mean(dim=(1, 2)) + 7.5)
+
+
+def test_report_prints_the_hires_and_inference_rows(rr):
+    point = {"arm": "real", "epoch": 5, "samples_seen": 5000, "iou2d": 0.5, "iou2d_initial": 0.5,
+             "iou2d_refine": 0.524, "depth_err_1_4m": 0.4}
+    anneal = {**point, "arm": "anneal", "epoch": 3, "from_real_epoch": 12, "samples_seen": 15000,
+              "iou2d_refine": 0.594}
+    results = {
+        "protocol": {"test_rooms": ["r06"], "test_panos": 12, "train_rooms": ["r01"], "train_panos": 6,
+                     "width": 512, "n": 500, "policy": {}},
+        "points": [point, anneal],
+        "hires": {"width": 1024, "epochs": 5, "samples_seen": 2500, "train_s": 2700.0, "iou2d": 0.613,
+                  "depth_err_1_4m": 0.31, "anneal_refine": {"depth_err_1_4m": 0.37}},
+        "inference_study": {"arm": "anneal", "tta": {"i+f": {"iou2d_merged": 0.594, "iou2d_initial": 0.541,
+                                                             "iou2d_refine": 0.59}},
+                            "polygon": {"merged: floor plan": 0.585}},
+    }
+    md = rr._markdown(results)
+    assert "| 512x1024, cosine | 2500 | 61.3 | 0.310 |" in md
+    assert "| 256x512 (real arm, constant rate), same rooms seen | 2500 | 52.4 | - |" in md
+    assert "(the anneal arm) | 7500 | 59.4 | 0.370 |" in md
+    assert "| mirror | 59.4 | 54.1 | 59.0 |" in md
+    assert "| merged: floor plan | 58.5 |" in md
