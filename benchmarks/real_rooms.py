@@ -498,10 +498,11 @@ def _plot(results: dict[str, Any], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    arms = sorted({q["arm"] for q in results["points"]}, key=lambda a: ("procedural", "real").index(a)
-                  if a in ("procedural", "real") else 2)
-    colours = ["tab:grey", "tab:blue", "tab:green", "tab:orange", "tab:red"]
-    for arm, colour in zip(arms, colours, strict=False):
+    seen = list(dict.fromkeys(q["arm"] for q in results["points"]))  # first appearance: stable colours
+    arms = [a for a in ("procedural", "real") if a in seen] + [a for a in seen if a not in ("procedural", "real")]
+    colours = ["tab:grey", "tab:blue", "tab:green", "tab:orange", "tab:red", "tab:purple", "tab:brown",
+               "tab:pink", "tab:olive", "tab:cyan"]
+    for arm, colour in zip(arms, colours * (1 + len(arms) // len(colours)), strict=False):
         pts = sorted((q for q in results["points"] if q["arm"] == arm), key=lambda q: q["samples_seen"])
         if pts:
             x = [q["samples_seen"] for q in pts]
