@@ -31,6 +31,7 @@ against samples seen, the rooms used).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import sys
@@ -57,15 +58,21 @@ POLICY = MergePolicy(u_threshold=0.2, distance_threshold=5.0)
 PRETRAIN_ARMS = ("procedural", "real", "anneal")
 
 
-def _depth_1_4(pset, policy: MergePolicy) -> float:
-    """Mean absolute depth error of the merged model over columns whose true depth is 1-4 m."""
+def _err_1_4(floor_lat: np.ndarray, camera_height_m: np.ndarray, gt_depth_m: np.ndarray,
+             valid: np.ndarray) -> float:
+    """Mean absolute depth error of a floor boundary ``(N, W)`` over the valid columns whose
+    true depth is 1-4 m."""
     from u2rle import geometry
 
+    pred = np.clip(geometry.floor_lat_to_depth(floor_lat, camera_height_m[:, None]), 1e-3, 50.0)
+    sel = valid & (gt_depth_m >= 1.0) & (gt_depth_m < 4.0)
+    return float(np.abs(pred - gt_depth_m)[sel].mean()) if sel.any() else float("nan")
+
+
+def _depth_1_4(pset, policy: MergePolicy) -> float:
+    """Mean absolute depth error of the merged model over columns whose true depth is 1-4 m."""
     floor, _ = policy.apply(pset.init_floor_lat, pset.ref_floor_lat, pset.init_sigma_lat, pset.camera_height_m)
-    pred = np.clip(geometry.floor_lat_to_depth(floor, pset.camera_height_m[:, None]), 1e-3, 50.0)
-    gt = pset.gt_depth_m
-    sel = pset.valid & (gt >= 1.0) & (gt < 4.0)
-    return float(np.abs(pred - gt)[sel].mean()) if sel.any() else float("nan")
+    return _err_1_4(floor, pset.camera_height_m, pset.gt_depth_m, pset.valid)
 
 
 def _stage_cfg(stage: str, data: str, args: argparse.Namespace, epochs: int, lr: float, batch: int,
@@ -194,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     for arm in ("anneal", "mix"):
         if arm not in arms:
             continue
-        start = {st: out / "real" / st / "last.pt" for st in ("initial", "refine")}
+        start = _last_pt(out, "real")
         if not all(p.is_file() for p in start.values()):
             print(f"{arm}: the real arm has not run; skipped", flush=True)
             continue
@@ -232,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[hires] held-out {results['hires']}", flush=True)
     if "finetune" in arms:
         ft = args.ft_name
-        start = {st: out / args.ft_from / st / "last.pt" for st in ("initial", "refine")}
+        start = _last_pt(out, args.ft_from)
         if not all(p.is_file() for p in start.values()):
             print(f"finetune: the {args.ft_from} arm has not finished; skipped", flush=True)
         else:
@@ -278,7 +285,7 @@ def _policy_on_train(out: Path, zind: str, width: int, arms: list[str]) -> dict[
 
     rows = {}
     for arm in arms:
-        ck = {st: out / arm / st / "last.pt" for st in ("initial", "refine")}
+        ck = _last_pt(out, arm)
         if not all(p.is_file() for p in ck.values()):
             continue
         train_set = cached_predictions(ck["initial"], ck["refine"], zind, "train", out / "pred-cache",
@@ -333,10 +340,10 @@ def _inference_study(out: Path, zind: str, width: int, arm: str) -> dict[str, An
     from u2rle.floorplan import floor_plan
     from u2rle.inference import gt_polygons, predict_dataset, run_stage
     from u2rle.merge import search_policy
-    from u2rle.metrics import iou_2d
+    from u2rle.metrics import iou_2d, star_polygon
     from u2rle.train import model_from_checkpoint
 
-    ck = {st: out / arm / st / "last.pt" for st in ("initial", "refine")}
+    ck = _last_pt(out, arm)
     init, ref = (model_from_checkpoint(ck[st])[0] for st in ("initial", "refine"))
     test, train_set = open_spec(zind, split="test"), open_spec(zind, split="train")
     rows: dict[str, Any] = {"arm": arm, "tta": {}, "polygon": {}}
@@ -353,22 +360,19 @@ def _inference_study(out: Path, zind: str, width: int, arm: str) -> dict[str, An
     h = np.array([s.camera_height_m for s in test])
     gts = gt_polygons(test)
     merged, _ = policy.apply(oi["floor"], orf["floor"], oi["sigma"], h)
-    from u2rle.metrics import star_polygon
+
+    def polygon(floor, corner, sigma, i: int, variant: str) -> np.ndarray:
+        if variant == "per-column polygon":
+            return star_polygon(floor[i], h[i])
+        use_corner = "corners" in variant and corner is not None
+        return floor_plan(floor[i], h[i], corner=corner[i] if use_corner else None,
+                          sigma=None if sigma is None else sigma[i], manhattan="Manhattan" in variant).vertices_m
 
     for name, floor, corner, sigma in (("merged", merged, oi.get("corner"), oi["sigma"]),
                                        ("refine", orf["floor"], orf.get("corner"), None)):
-        for variant, kw in (("per-column polygon", None), ("floor plan", {}), ("floor plan + corners", {"c": 1}),
-                            ("floor plan, Manhattan", {"manhattan": True}),
-                            ("floor plan + corners, Manhattan", {"c": 1, "manhattan": True})):
-            ious = []
-            for i in range(len(test)):
-                if kw is None:
-                    poly = star_polygon(floor[i], h[i])
-                else:
-                    plan = floor_plan(floor[i], h[i], corner=corner[i] if kw.get("c") and corner is not None else None,
-                                      sigma=None if sigma is None else sigma[i], manhattan=kw.get("manhattan", False))
-                    poly = plan.vertices_m
-                ious.append(iou_2d(poly, gts[i]))
+        for variant in ("per-column polygon", "floor plan", "floor plan + corners", "floor plan, Manhattan",
+                        "floor plan + corners, Manhattan"):
+            ious = [iou_2d(polygon(floor, corner, sigma, i, variant), gts[i]) for i in range(len(test))]
             rows["polygon"][f"{name}: {variant}"] = float(np.mean(ious))
     print(f"[inference study] {rows}", flush=True)
     return rows
@@ -378,7 +382,6 @@ def _score_stage(checkpoint: Path, zind: str, width: int) -> dict[str, float]:
     """One stage alone on the held-out rooms: its own floor boundary's 2D IoU and depth
     error over columns 1-4 m away (what the merged score cannot show when the two stages
     were trained at different widths)."""
-    from u2rle import geometry
     from u2rle.inference import evaluate_model
     from u2rle.train import model_from_checkpoint
 
@@ -386,10 +389,8 @@ def _score_stage(checkpoint: Path, zind: str, width: int) -> dict[str, float]:
     samples = open_spec(zind, split="test")
     metrics, outs = evaluate_model(model, samples, width, batch_size=2, return_outputs=True)
     gt = np.stack([s.columns(width)[2] for s in samples])
-    h = np.array([s.camera_height_m for s in samples])[:, None]
-    pred = np.clip(geometry.floor_lat_to_depth(outs["floor"], h), 1e-3, 50.0)
-    sel = np.isfinite(gt) & (gt >= 1.0) & (gt < 4.0)
-    return {"iou2d": float(metrics["iou2d"]), "depth_err_1_4m": float(np.abs(pred - gt)[sel].mean()),
+    h = np.array([s.camera_height_m for s in samples])
+    return {"iou2d": float(metrics["iou2d"]), "depth_err_1_4m": _err_1_4(outs["floor"], h, gt, np.isfinite(gt)),
             "depth_err_mean": float(metrics["depth_err_mean"]), "n_panos": len(samples)}
 
 
@@ -406,10 +407,15 @@ def _epochs_done(checkpoint: Path) -> int:
     return int(torch.load(checkpoint, map_location="cpu", weights_only=True)["epoch"]) + 1
 
 
+def _last_pt(out: Path, arm: str) -> dict[str, Path]:
+    """An arm's last checkpoints by stage (they may not exist yet)."""
+    return {st: out / arm / st / "last.pt" for st in ("initial", "refine")}
+
+
 def _last_models(out: Path, results: dict[str, Any]) -> tuple[str, dict[str, Path]]:
     """The arm with the most samples seen whose last checkpoints are on disk, and those."""
     for q in sorted(results["points"], key=lambda q: -q["samples_seen"]):
-        ck = {st: out / q["arm"] / st / "last.pt" for st in ("initial", "refine")}
+        ck = _last_pt(out, q["arm"])
         if all(p.is_file() for p in ck.values()):
             return q["arm"], ck
     raise FileNotFoundError(f"{out}: no arm has both stages' last.pt")
@@ -432,7 +438,7 @@ def _figures(args: argparse.Namespace, results: dict[str, Any]) -> None:
     zind = f"zind:{args.zind},{ZIND_OPTIONS}"
     if args.figures_arm:
         arm = args.figures_arm
-        ck = {st: args.out / arm / st / "last.pt" for st in ("initial", "refine")}
+        ck = _last_pt(args.out, arm)
         missing = [str(p) for p in ck.values() if not p.is_file()]
         if missing:
             raise SystemExit(f"--figures-arm {arm}: no checkpoint {', '.join(missing)}")
@@ -500,9 +506,9 @@ def _plot(results: dict[str, Any], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     seen = list(dict.fromkeys(q["arm"] for q in results["points"]))  # first appearance: stable colours
     arms = [a for a in ("procedural", "real") if a in seen] + [a for a in seen if a not in ("procedural", "real")]
-    colours = ["tab:grey", "tab:blue", "tab:green", "tab:orange", "tab:red", "tab:purple", "tab:brown",
-               "tab:pink", "tab:olive", "tab:cyan"]
-    for arm, colour in zip(arms, colours * (1 + len(arms) // len(colours)), strict=False):
+    colours = itertools.cycle(["tab:grey", "tab:blue", "tab:green", "tab:orange", "tab:red", "tab:purple",
+                               "tab:brown", "tab:pink", "tab:olive", "tab:cyan"])
+    for arm, colour in zip(arms, colours, strict=False):  # the cycle never ends
         pts = sorted((q for q in results["points"] if q["arm"] == arm), key=lambda q: q["samples_seen"])
         if pts:
             x = [q["samples_seen"] for q in pts]

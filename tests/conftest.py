@@ -50,6 +50,16 @@ def tiny_train_config(tmp_data: str = "synthetic:n=8,seed=0,val_size=4,test_size
                        optim=optim, workers=kw.pop("workers", 0), **kw)
 
 
+def load_benchmark(name: str):
+    """``benchmarks/<name>.py`` as a module (the benchmarks are scripts, not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"{name}_bench", REPO_ROOT / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def untrained_checkpoints(root: Path, width: int = 256) -> dict[str, Path]:
     """Untrained initial and refinement checkpoints of the tiny config (architecture and
     plumbing only), seeded: ``{"initial": path, "refine": path}``."""

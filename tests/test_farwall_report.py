@@ -2,21 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from .conftest import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def farwall():
-    spec = importlib.util.spec_from_file_location("farwall_bench", ROOT / "benchmarks" / "farwall.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("farwall")
 
 
 def _row(errs, iou, count=10):

@@ -92,9 +92,7 @@ class MixedSamples(SampleList):
         if not -self._len <= index < self._len:
             raise IndexError(f"index {index} out of range for {self._len} samples")
         index %= self._len
-        k = bisect.bisect_right(self._starts, index) - 1
-        while len(self.parts[k][0]) == 0:  # an empty part holds no index: the next one does
-            k += 1
+        k = bisect.bisect_right(self._starts, index) - 1  # the last part starting at or before: never an empty one
         return k, (index - self._starts[k]) % len(self.parts[k][0])
 
     def __getitem__(self, index):  # type: ignore[override]
@@ -200,11 +198,9 @@ def open_spec(spec: str, **overrides: Any) -> Sequence[LayoutSample]:
     same ``overrides`` and returns a :class:`MixedSamples`.
     """
     parts = split_mix(spec)
-    if len(parts) > 1:
+    if len(parts) > 1 or parts[0][0] > 1:
         return MixedSamples([(open_spec(sub, **overrides), r) for r, sub in parts],
                             description=" + ".join(f"{r}*{sub}" if r > 1 else sub for r, sub in parts))
-    if parts[0][0] != 1:
-        return MixedSamples([(open_spec(parts[0][1], **overrides), parts[0][0])], description=spec.strip())
     name, root, options = parse_data_spec(spec)
     options.update(overrides)
     return open_dataset(name, root, **options)
