@@ -636,6 +636,14 @@ def _scheduler(space: SearchSpace):
                          max_t=sch.max_t or 10_000, stop_last_trials=False)
 
 
+# The local instance's processes poll for each other's sockets every 100 ms instead of every
+# second, with the same 10 s budget as Ray's defaults (10 x 1000 ms): the raylet's first
+# connection to its object store often misses by a few milliseconds and then waited a whole
+# second (ray.init 3.4-3.6 s instead of 2.4-2.6 s in about one start in four here).
+LOCAL_RAY_ENV = {"RAY_raylet_client_connect_timeout_milliseconds": "100",
+                 "RAY_raylet_client_num_connect_attempts": "100"}
+
+
 def _init_ray(address: str | None, num_cpus: int | None, verbose: int = 1) -> bool:
     """Connect to (or start) Ray; returns True when this call started a local instance.
 
@@ -651,6 +659,8 @@ def _init_ray(address: str | None, num_cpus: int | None, verbose: int = 1) -> bo
     if address:
         ray.init(address=address, log_to_driver=bool(verbose), **quiet)
         return False
+    for key, value in LOCAL_RAY_ENV.items():  # read by the processes ray.init starts; a user's own setting wins
+        os.environ.setdefault(key, value)
     ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=bool(verbose), **quiet)
     return True
 

@@ -323,3 +323,31 @@ def test_asha_stopped_trials_end_finished_and_tagged(tmp_path):
     assert all(float(r.data.params["sampled.shared.optim.lr"]) < 1e-6 for r in stopped)
     best = next(r for r in children if r.data.tags["u2rle.trial_id"] == res.best_trial_id)
     assert "u2rle.stopped_early" not in best.data.tags  # selection uses finished merges only
+
+
+def test_local_ray_polls_its_sockets_fast_with_the_same_budget(monkeypatch):
+    """A local instance starts with 100 ms socket polling (Ray's 10 s budget kept); a value
+    the user set wins; connecting to a running cluster (``--address``) sets nothing."""
+    import ray
+
+    import pipelines.sweep as sweep
+
+    seen: list[dict] = []
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", lambda **kw: seen.append({**kw, "env": dict(os.environ)}))
+    for key in sweep.LOCAL_RAY_ENV:  # recorded, so that what _init_ray sets is undone after the test
+        monkeypatch.setenv(key, "unset")
+        monkeypatch.delenv(key)
+    assert sweep._init_ray("127.0.0.1:6379", None) is False
+    assert not any(k in seen[-1]["env"] for k in sweep.LOCAL_RAY_ENV)
+
+    assert sweep._init_ray(None, 2) is True
+    env = seen[-1]["env"]
+    timeout_ms = int(env["RAY_raylet_client_connect_timeout_milliseconds"])
+    attempts = int(env["RAY_raylet_client_num_connect_attempts"])
+    assert timeout_ms == 100 and timeout_ms * attempts == 10 * 1000  # Ray's default: 10 x 1000 ms
+    assert seen[-1]["num_cpus"] == 2 and seen[-1]["include_dashboard"] is False
+
+    monkeypatch.setenv("RAY_raylet_client_connect_timeout_milliseconds", "2000")
+    sweep._init_ray(None, 2)
+    assert seen[-1]["env"]["RAY_raylet_client_connect_timeout_milliseconds"] == "2000"
