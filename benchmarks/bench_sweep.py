@@ -3,6 +3,7 @@ on the ablation grid (one process per case; ``run_all.py`` runs them).
 
     python benchmarks/bench_sweep.py overhead [--trials 4] [--repeats 3] [--marginal 12]
     python benchmarks/bench_sweep.py cache_saving [--seeds 0,1]
+    python benchmarks/bench_sweep.py registration [--repeats 3]
 
 Overhead per trial = (sweep wall time - the trials' own time) / K, with trials run one at a
 time so their own times add up; the trials are tiny (128x256, ResNet-18, 3 panoramas, one
@@ -184,9 +185,59 @@ def case_cache_saving(args) -> list[dict]:
             record("ablation_stage_cache_saving", 1 - res.stage_trainings / slots, "fraction", cfg)]
 
 
+def case_registration(args) -> list[dict]:
+    """Registering a trial's model against a real MLflow HTTP tracking server (the cluster
+    setup): a one-trial tiny sweep supplies the trial folder and its MLflow run (params and
+    every metric's history); each repeat copies that run into a fresh run on the server and
+    times :func:`pipelines.model_registry.log_trial_model` (package, log, serving-input check,
+    register, alias) into it. Imports are warmed first (:func:`prewarm`), as in a sweep."""
+    import mlflow
+    from mlflow.entities import Metric, Param
+
+    from pipelines.mlflow_server import MlflowServer
+    from pipelines.model_registry import log_trial_model, prewarm
+    from pipelines.sweep import run_sweep
+
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    with tempfile.TemporaryDirectory(prefix="u2rle-bench-") as tmp:
+        space = Path(tmp) / "one.yaml"
+        space.write_text(yaml.safe_dump({"trial": {"shared": TINY, "overlays": 0},
+                                         "space": {"merge.u_threshold": {"grid": [0.1]}},
+                                         "search": {"searcher": "grid", "num_samples": 1, "max_concurrent": 1},
+                                         "resources": {"cpu": 1}}))
+        local = f"sqlite:///{tmp}/mlflow.db"
+        res = run_sweep(space, tracking_uri=local, storage=Path(tmp) / "sweeps", num_cpus=2, evaluate_test=False,
+                        register_model=False)
+        src = mlflow.MlflowClient(local)
+        [trial_run] = src.search_runs([src.get_experiment_by_name(res.experiment).experiment_id],
+                                      f"tags.`u2rle.trial_id` = '{res.best_trial_id}'")
+        history = [m for k in trial_run.data.metrics for m in src.get_metric_history(trial_run.info.run_id, k)]
+        params = [Param(k, v) for k, v in trial_run.data.params.items()]
+        trial_dir = Path(tmp) / "sweeps" / res.name / "trials" / res.best_trial_id
+        prewarm()
+        times = []
+        with MlflowServer(f"sqlite:///{tmp}/server.db", Path(tmp) / "artifacts") as server:
+            client = mlflow.MlflowClient(server.url)
+            experiment_id = client.create_experiment("registration")
+            for _ in range(args.repeats):
+                run_id = client.create_run(experiment_id).info.run_id
+                for i in range(0, len(history), 1000):  # MLflow's batch limit
+                    client.log_batch(run_id, metrics=[Metric(m.key, m.value, m.timestamp, m.step)
+                                                      for m in history[i:i + 1000]],
+                                     params=params if i == 0 else [])
+                t0 = time.perf_counter()
+                log_trial_model(trial_dir, server.url, run_id, "u2rle-bench", "champion")
+                times.append(time.perf_counter() - t0)
+    cfg = {"tracking": "MLflow HTTP server on 127.0.0.1 (sqlite backend, artifacts served)",
+           "metric_keys": len(trial_run.data.metrics), "metric_points": len(history), "params": len(params),
+           "repeats": len(times), "runs_s": [round(t, 3) for t in times], "value_is": "median",
+           "model": "tiny trial (128x256, ResNet-18, CPHC)"}
+    return [record("register_model_http_s", sorted(times)[len(times) // 2], "s", cfg)]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("case", choices=["overhead", "cache_saving"])
+    ap.add_argument("case", choices=["overhead", "cache_saving", "registration"])
     ap.add_argument("--trials", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=3, help="K-trial sweeps to run; the median is recorded")
     ap.add_argument("--marginal", type=int, default=0,
@@ -194,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
-    emit({"overhead": case_overhead, "cache_saving": case_cache_saving}[args.case](args), args.out)
+    cases = {"overhead": case_overhead, "cache_saving": case_cache_saving, "registration": case_registration}
+    emit(cases[args.case](args), args.out)
     return 0
 
 

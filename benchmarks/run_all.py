@@ -66,6 +66,8 @@ def cases(quick: bool, horizonnet: str | None = None, hn_python: str | None = No
         ("merge", ["bench_merge.py", "--repeats", "3" if quick else "5"], False),
         ("sweep_overhead", ["bench_sweep.py", "overhead", "--trials", "4", "--marginal", "12"], True),
         ("cache_saving", ["bench_sweep.py", "cache_saving", "--seeds", "0,1"], True),
+        # registering a model against a real MLflow HTTP server (the cluster setup)
+        ("registration", ["bench_sweep.py", "registration", "--repeats", "3"], True),
         # the served model under load: 8 concurrent clients x 50 real panoramas (a real server)
         ("serve", ["bench_serve.py", "--clients", "8", "--requests", "20" if quick else "50"], True),
         # the GPU recipe: measured on CUDA, "not measured" records elsewhere

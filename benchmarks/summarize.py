@@ -45,6 +45,8 @@ HEADLINES = [
      "registering the champion)", "{:.1f} s"),
     ("sweep_overhead_marginal_s_per_trial", "marginal overhead per extra trial (12- vs 4-trial sweep, same run)",
      "{:.2f} s"),
+    ("register_model_http_s", "registering a trial's model against an MLflow HTTP server (package, log, serving-input "
+     "check, register; 169 metric keys in the trial's run)", "{:.2f} s"),
     ("ablation_stage_cache_saving", "stage trainings saved by the stage cache on the ablation grid", "{:.0%}"),
     ("predict_folder_panos_per_s", "`u2rle predict` over 23 real 2048×1024 panoramas, both stages + merge + JSON, "
      "ResNet-50 + CPHC, bf16 auto", "{:.3g} /s"),

@@ -15,7 +15,8 @@ The model (an MLflow pyfunc, "models from code") is laid out as::
                                    code_revision, policy, width, both stage configs, weights' SHA-256),
                                    initial.pt, refine.pt
 
-It is logged into the trial's MLflow run (a LoggedModel whose source run is the trial),
+It is logged as the trial's MLflow run's output (a LoggedModel whose source run is the trial,
+with the run's params; the package's ``u2rle_model.json`` records the run id too),
 registered as ``u2rle-<experiment>`` (or the name given), and after a sweep the alias
 ``champion`` points at the best trial's version; the sweep's parent run gets the tags
 ``u2rle.model_uri`` (``models:/NAME/VERSION``), ``u2rle.model_name`` and ``u2rle.model_version``.
@@ -311,19 +312,32 @@ def log_trial_model(trial_dir: str | Path, tracking_uri: str, run_id: str, name:
     """Log a finished trial's model into run ``run_id``, register it as ``name`` and set
     ``alias`` on its version (see the module docstring); returns the version."""
     import mlflow.pyfunc
+    from mlflow.entities import LoggedModelOutput
     from mlflow.models import Model
 
     client = _client(tracking_uri)
     version = _existing_version(client, name, run_id)
     model_id = None
     if version is None:
-        experiment_id = client.get_run(run_id).info.experiment_id
+        run = client.get_run(run_id)
+        experiment_id = run.info.experiment_id
         with tempfile.TemporaryDirectory(prefix="u2rle-model-") as tmp, _mlflow_uris(tracking_uri, experiment_id):
             pkg = package_trial(trial_dir, Path(tmp) / "u2rle", {"run_id": run_id, **(tags or {})})
-            info = Model.log(None, mlflow.pyfunc, name=MODEL_NAME_IN_RUN, run_id=run_id, registered_model_name=name,
-                             await_registration_for=60, **_pyfunc_kwargs(pkg, Path(tmp)))
+            # The LoggedModel is created here (source run, the run's params, MLflow's context
+            # tags) and handed to Model.log without a run: given a run, Model.log asks for the
+            # history of every metric key of it, one request per key (169 keys: 0.25 s on
+            # sqlite, ~1 s against an HTTP server), to link the ones logged at step 0, and a
+            # trial logs none there. The run lists the model as its output below; the version's
+            # run is the model's source run.
+            model = mlflow.initialize_logged_model(name=MODEL_NAME_IN_RUN, source_run_id=run_id,
+                                                   params={k: str(v) for k, v in run.data.params.items()},
+                                                   experiment_id=experiment_id)
+            info = Model.log(None, mlflow.pyfunc, name=MODEL_NAME_IN_RUN, model_id=model.model_id,
+                             registered_model_name=name, await_registration_for=60,
+                             **_pyfunc_kwargs(pkg, Path(tmp)))
             revision = json.loads((pkg / "u2rle_model.json").read_text())["code_revision"]
         model_id = info.model_id
+        client.log_outputs(run_id, [LoggedModelOutput(model_id, step=0)])
         logged = client.get_logged_model(model_id)
         if logged.experiment_id != experiment_id:  # MLflow chose another experiment (e.g. a fluent one set)
             raise RuntimeError(f"model {model_id} was logged into experiment {logged.experiment_id}, not the run's "

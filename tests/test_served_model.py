@@ -82,6 +82,14 @@ def test_sweep_registers_the_best_trial_as_champion(sweep, tmp_path):
     source = client.get_run(version.run_id)
     assert source.data.tags["u2rle.trial_id"] == res.best_trial_id
     assert source.data.tags["mlflow.parentRunId"] == res.parent_run_id
+    # the run lists the model as its output; the model's source run is the trial's, with its params
+    from mlflow.entities import LoggedModelStatus
+
+    [output] = source.outputs.model_outputs
+    logged = client.get_logged_model(output.model_id)
+    assert logged.source_run_id == version.run_id and logged.status == LoggedModelStatus.READY
+    assert logged.params == {k: str(v) for k, v in source.data.params.items()} and logged.params
+    assert logged.name == "model" and version.source == f"models:/{output.model_id}"
     assert version.tags["u2rle.code_revision"] == code_revision()
     assert json.loads((sweep["root"] / "sweeps" / res.name / "summary.json").read_text())["model_uri"] == res.model_uri
 
