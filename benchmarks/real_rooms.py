@@ -80,8 +80,8 @@ def _stage_cfg(stage: str, data: str, args: argparse.Namespace, epochs: int, lr:
     return from_dict(TrainConfig, {
         "stage": stage, "data": data, "width": args.width,
         "model": {"backbone": "resnet18", "compression": "cphc", "rnn_hidden": 128, "rnn_layers": 1},
-        "optim": {"epochs": epochs, "batch_size": batch, "lr": lr, "schedule": schedule}, "workers": 0, "seed": 0,
-        "augment": {"photometric": photometric}, "init_checkpoint": init, "log_every": 50,
+        "optim": {"epochs": epochs, "batch_size": batch, "lr": lr, "schedule": schedule}, "workers": 0,
+        "seed": args.seed, "augment": {"photometric": photometric}, "init_checkpoint": init, "log_every": 50,
         "max_val_samples": args.val_size,
     }, f"real_rooms {stage}")
 
@@ -106,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ft-epochs", type=int, default=4, help="fine-tuning epochs per stage")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--seed", type=int, default=0,
+                    help="seed of the synthetic rooms and of training (weights, sample order, augmentation); "
+                         "a replicate of a recipe differs only in it")
     ap.add_argument("--ratio", type=float, default=0.8, help="appearance_ratio of the real arm")
     ap.add_argument("--arms", default="procedural,real,finetune",
                     help="comma-separated: procedural, real, anneal, mix, hires, finetune")
@@ -158,9 +161,10 @@ def main(argv: list[str] | None = None) -> int:
     results["protocol"] = {
         "zind": zind, "train_rooms": train_rooms, "test_rooms": test_rooms,
         "test_panos": len(open_spec(zind, split="test")), "train_panos": len(open_spec(zind, split="train")),
-        "policy": POLICY.to_dict(), "width": args.width, "n": args.n, "backbone": "resnet18",
+        "policy": POLICY.to_dict(), "width": args.width, "n": args.n, "backbone": "resnet18", "seed": args.seed,
     }
-    base = f"synthetic:n={args.n},seed=0,val_size={args.val_size},test_size={args.val_size},clutter=home,camera=real"
+    base = (f"synthetic:n={args.n},seed={args.seed},val_size={args.val_size},test_size={args.val_size},"
+            "clutter=home,camera=real")
     specs = {
         "procedural": base,
         "real": f"{base},appearance={source},appearance_ratio={args.ratio},appearance_cache={out / 'bank'},"
@@ -530,7 +534,8 @@ def _markdown(results: dict[str, Any]) -> str:
         f"Held-out rooms (never trained on, never in the bank): {', '.join(p['test_rooms'])} "
         f"({p['test_panos']} panos). Training rooms: {', '.join(p['train_rooms'])} ({p['train_panos']} panos). "
         f"Appearance bank rooms: {', '.join(p.get('appearance_rooms', []))}. "
-        f"{p['width'] // 2}x{p['width']}, ResNet-18 from random init, {p['n']} synthetic rooms per epoch, "
+        f"{p['width'] // 2}x{p['width']}, ResNet-18 from random init (seed {p.get('seed', 0)}), "
+        f"{p['n']} synthetic rooms per epoch, "
         f"merge policy {p['policy']}.", "",
         "| arm | epoch | samples seen (both stages) | 2D IoU merged % | 2D IoU initial % | 2D IoU refine % "
         "| depth err 1-4 m, merged (m) |",
