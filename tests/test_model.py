@@ -538,16 +538,21 @@ def test_fuse_pointwise_is_the_folded_model(compression):
         assert torch.allclose(torch.roll(f, shift, dims=-1), r, atol=1e-4)
     with torch.no_grad():  # a used model (its weights reordered for oneDNN) still copies, and a batch of 1 runs
         assert torch.allclose(copy.deepcopy(f32)(x[:1])["floor"], ref["floor"][:1], atol=1e-4)
-    # bf16: within bf16 rounding of the autocast forward, channels-last or not
+    # bf16: within bf16 rounding of the autocast forward, channels-last or not; refused with a
+    # clear error on a CPU without oneDNN's bf16 instructions
     b16 = copy.deepcopy(m)
-    fuse_pointwise(b16, torch.bfloat16)
-    for cl in (False, True):
-        xi = x.contiguous(memory_format=torch.channels_last) if cl else x
-        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-            want, have = m(xi), b16(xi)
-        for k in want:
-            err = (want[k].float() - have[k].float()).abs().max().item()
-            assert err < 0.05 * (1 + want[k].float().abs().max().item()), (k, cl, err)
+    if not pointwise_fusion_available(dtype=torch.bfloat16):
+        with pytest.raises(RuntimeError, match="bf16 instructions"):
+            fuse_pointwise(b16, torch.bfloat16)
+    else:
+        fuse_pointwise(b16, torch.bfloat16)
+        for cl in (False, True):
+            xi = x.contiguous(memory_format=torch.channels_last) if cl else x
+            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+                want, have = m(xi), b16(xi)
+            for k in want:
+                err = (want[k].float() - have[k].float()).abs().max().item()
+                assert err < 0.05 * (1 + want[k].float().abs().max().item()), (k, cl, err)
     m.train()
     with pytest.raises(RuntimeError, match="eval mode"):
         fuse_pointwise(m)

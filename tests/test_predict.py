@@ -198,7 +198,7 @@ def test_bf16_predictor_fuses_and_stays_near_fp32(checkpoints, zind_root):
     fast = Predictor(checkpoints["initial"], checkpoints["refine"], precision="bf16", channels_last=True,
                      always_refine=True)
     n_fused = sum(isinstance(m, FusedConv2d) for m in fast.initial.modules())
-    assert n_fused == (24 if pointwise_fusion_available() else 0)  # ResNet-18: 20, CPHC: 4
+    assert n_fused == (24 if pointwise_fusion_available(dtype=torch.bfloat16) else 0)  # ResNet-18: 20, CPHC: 4
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.initial.modules())
     a, b = ref.predict_image(image), fast.predict_image(image)
     for key in ("floor_lat", "ceil_lat"):

@@ -179,7 +179,8 @@ class Predictor:
                 continue
             if self.precision != "fp32":  # fp32 keeps the reference arithmetic (see u2rle.model.fuse)
                 fold_batchnorm(m.eval())
-                if self.precision == "bf16" and self.channels_last and pointwise_fusion_available(self.device):
+                if (self.precision == "bf16" and self.channels_last
+                        and pointwise_fusion_available(self.device, torch.bfloat16)):
                     fuse_pointwise(m, torch.bfloat16)
             if self.channels_last:
                 m.to(memory_format=torch.channels_last)

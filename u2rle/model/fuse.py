@@ -71,10 +71,17 @@ def fold_batchnorm(model: nn.Module) -> int:
 # --------------------------------------------------------------------------------------
 # Pointwise fusion on the CPU (oneDNN post-ops)
 # --------------------------------------------------------------------------------------
-def pointwise_fusion_available(device: torch.device | str = "cpu") -> bool:
-    """Whether :func:`fuse_pointwise` can run: a CPU device and torch built with oneDNN."""
-    return (torch.device(device).type == "cpu" and torch.backends.mkldnn.is_available()
-            and hasattr(torch.ops.mkldnn, "_convolution_pointwise"))
+def pointwise_fusion_available(device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> bool:
+    """Whether :func:`fuse_pointwise` can run in ``dtype``: a CPU device and torch built with
+    oneDNN; for bf16 also a CPU whose instructions oneDNN's bf16 convolutions need (AVX-512
+    BW/VL/DQ or AVX-NE-CONVERT: an AVX2-only CPU runs bf16 only through autocast's fallback)."""
+    if not (torch.device(device).type == "cpu" and torch.backends.mkldnn.is_available()
+            and hasattr(torch.ops.mkldnn, "_convolution_pointwise")):
+        return False
+    if dtype == torch.bfloat16:
+        check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+        return bool(check is not None and check())
+    return True
 
 
 class FusedConv2d(nn.Module):
@@ -167,12 +174,14 @@ def fuse_pointwise(model: nn.Module, dtype: torch.dtype = torch.bfloat16) -> int
     (the compression layers). The fused layers compute in ``dtype`` (bf16 on the CPU: the
     elementwise passes the convolutions' epilogues absorb were ~40 % of a bf16 forward);
     everything else is untouched. Returns the number of convolutions fused. Raises
-    ``RuntimeError`` in training mode or where :func:`pointwise_fusion_available` is false.
+    ``RuntimeError`` in training mode or where :func:`pointwise_fusion_available` is false
+    for ``dtype``.
     """
     if model.training:
         raise RuntimeError("fuse_pointwise needs a model in eval mode")
-    if not pointwise_fusion_available():
-        raise RuntimeError("pointwise fusion needs torch built with oneDNN (mkldnn)")
+    if not pointwise_fusion_available("cpu", dtype):
+        raise RuntimeError(f"pointwise fusion in {dtype} needs torch built with oneDNN (mkldnn)"
+                           + (" and a CPU with oneDNN's bf16 instructions" if dtype == torch.bfloat16 else ""))
     n = 0
     for module in list(model.modules()):
         for name, child in list(module.named_children()):
