@@ -50,8 +50,11 @@ class MlflowServer:
         return f"http://{self.host}:{self.port}"
 
     def start(self) -> MlflowServer:
-        if self.backend_store_uri.startswith("sqlite:///"):
-            Path(self.backend_store_uri[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
+        # the store is created (or upgraded) here, once, under its lock: a server that creates a
+        # new sqlite store itself races any other process opening it
+        from pipelines.tracking import prepare_sqlite_store
+
+        prepare_sqlite_store(self.backend_store_uri)
         if isinstance(self.artifacts_destination, Path):
             self.artifacts_destination.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ, MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false", MLFLOW_DISABLE_TELEMETRY="true")

@@ -75,42 +75,73 @@ def _link_new(src: Path, dst: Path) -> bool:
         tmp.unlink(missing_ok=True)
 
 
-def prepare_sqlite_store(tracking_uri: str) -> None:
-    """Create a new local sqlite store from a cached empty one instead of MLflow's migrations.
+STORE_LOCK_TIMEOUT_S = 300.0  # creating or upgrading a store takes seconds; a held lock this long is a hung process
 
-    A new sqlite store costs MLflow its whole chain of schema migrations (3-8 s here), every
-    sweep with a fresh store pays it. The first creation on a machine builds an empty store
-    with MLflow itself and keeps it in ``~/.cache/u2rle/mlflow-schema/<mlflow version>.db``
-    (``U2RLE_CACHE_DIR``); later new stores are copies of it with the ``Default``
-    experiment's artifact location and times set as MLflow would have set them for this
-    process (``<cwd>/mlruns/0``, now). MLflow verifies the copied schema revision when it
-    opens the store, as for any store. Existing stores, other URIs: nothing is done.
-    """
-    if not tracking_uri.startswith("sqlite:///"):
-        return
-    db = Path(tracking_uri[len("sqlite:///"):])
-    db.parent.mkdir(parents=True, exist_ok=True)
-    if db.exists():
-        return
+
+def sqlite_path(tracking_uri: str) -> Path | None:
+    """The database file of a ``sqlite:///PATH`` URI, else None."""
+    return Path(tracking_uri[len("sqlite:///"):]) if tracking_uri.startswith("sqlite:///") else None
+
+
+def _store_lock(path: Path):
+    """An exclusive lock beside ``path`` (``<name>.lock``, ``flock``), shared by every process on the host."""
+    from filelock import FileLock
+
+    return FileLock(str(path.with_name(path.name + ".lock")), timeout=STORE_LOCK_TIMEOUT_S)
+
+
+def _revision(db: Path) -> str | None:
+    """The schema revision a sqlite store records (``alembic_version``), None if it has none (yet)."""
     import sqlite3
 
+    try:
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)
+        try:
+            row = con.execute("SELECT version_num FROM alembic_version").fetchone()
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return None
+    return row[0] if row else None
+
+
+def _template_path() -> Path:
     import mlflow
 
-    template = _schema_cache_dir() / f"{mlflow.__version__}.db"
-    try:
+    return _schema_cache_dir() / f"{mlflow.__version__}.db"
+
+
+def _template() -> Path:
+    """An empty store at this MLflow's schema head, built once a machine (under its own lock)."""
+    template = _template_path()
+    if template.is_file():
+        return template
+    template.parent.mkdir(parents=True, exist_ok=True)
+    with _store_lock(template):
         if not template.is_file():
             from mlflow.tracking import MlflowClient
 
-            template.parent.mkdir(parents=True, exist_ok=True)
             build = template.with_name(f".build-{uuid.uuid4().hex}.db")
             try:
                 MlflowClient(tracking_uri=f"sqlite:///{build}").get_experiment("0")  # runs the migrations
                 _link_new(build, template)
             finally:
                 build.unlink(missing_ok=True)
-        if _link_new(template, db):
+    return template
+
+
+def _create_from_template(db: Path) -> bool:
+    """Copy the template to a missing ``db`` with the ``Default`` experiment's artifact location and
+    times set as MLflow would have set them for this process (``<cwd>/mlruns/0``, now)."""
+    import sqlite3
+
+    try:
+        template = _template()
+        tmp = db.with_name(f".{db.name}.{uuid.uuid4().hex}.tmp")
+        try:
+            shutil.copyfile(template, tmp)
             now = int(time.time() * 1000)
-            con = sqlite3.connect(db)
+            con = sqlite3.connect(tmp)
             try:
                 with con:
                     con.execute("UPDATE experiments SET artifact_location = ?, creation_time = ?, "
@@ -118,8 +149,70 @@ def prepare_sqlite_store(tracking_uri: str) -> None:
                                 (str(Path.cwd().resolve() / "mlruns" / "0"), now, now))
             finally:
                 con.close()
-    except (OSError, sqlite3.Error) as exc:  # the cache is an optimisation: MLflow creates the store itself
+            os.link(tmp, db)  # the store appears complete or not at all
+        finally:
+            tmp.unlink(missing_ok=True)
+        return True
+    except FileExistsError:
+        return True
+    except (OSError, sqlite3.Error) as exc:  # the template is an optimisation: MLflow creates the store itself
         log.debug("tracking: no schema template (%s); MLflow creates %s", exc, db)
+        return False
+
+
+def prepare_sqlite_store(tracking_uri: str) -> None:
+    """Make a local sqlite store ready before any MLflow client of this process opens it.
+
+    MLflow creates a missing store's tables and runs its schema migrations in whichever
+    client opens it first, with no lock: two processes opening one new store at once fail
+    (``table _alembic_tmp_... already exists``, ``duplicate column name``). Every u2rle
+    command that can touch a store (sweep, trial, ablate, report, predict and resolve with
+    ``models:/``, ``mlflow-server``, ``serve``) calls this first. The store is created, a
+    store without tables initialised, or an older schema upgraded (after a copy to
+    ``<name>.bak-<revision>``), once, under an exclusive lock on ``<name>.lock`` beside it;
+    a store already at the schema head costs one read and no lock.
+
+    A new store is a copy of an empty one kept in
+    ``~/.cache/u2rle/mlflow-schema/<mlflow version>.db`` (``U2RLE_CACHE_DIR``), built once a
+    machine with MLflow's own migrations (3-8 s that every new store would otherwise pay),
+    linked into place so that it appears complete or not at all. Other URIs: nothing is done.
+    """
+    db = sqlite_path(tracking_uri)
+    if db is None:
+        return
+    db.parent.mkdir(parents=True, exist_ok=True)
+    if db.is_file():
+        template = _template_path()
+        if template.is_file() and _revision(db) is not None and _revision(db) == _revision(template):
+            return  # at this MLflow's schema head: nothing to create, nothing to upgrade
+    with _store_lock(db):
+        if not db.exists() and _create_from_template(db):
+            return
+        _open_or_upgrade(tracking_uri, db)
+
+
+def _open_or_upgrade(tracking_uri: str, db: Path) -> None:
+    """Under the store's lock: let MLflow create missing tables, or upgrade an older schema."""
+    from mlflow.exceptions import MlflowException
+    from mlflow.store.db import utils as db_utils
+
+    engine = db_utils.create_sqlalchemy_engine_with_retry(tracking_uri)
+    try:
+        if not db_utils._all_tables_exist(engine):
+            db_utils._initialize_tables(engine)
+            return
+        found, head = db_utils._get_schema_version(engine), db_utils._get_latest_schema_revision()
+        if found != head:
+            backup = db.with_name(f"{db.name}.bak-{found}")
+            log.warning("tracking: upgrading %s from schema %s to %s (a copy is kept at %s)", db, found, head, backup)
+            shutil.copyfile(db, backup)
+            try:
+                db_utils._upgrade_db(engine)
+            except Exception as exc:  # noqa: BLE001 - MLflow's migrations raise several kinds
+                raise MlflowException(f"{db}: upgrading the MLflow schema from {found} to {head} failed ({exc}); "
+                                      f"the store before the upgrade is at {backup}") from exc
+    finally:
+        engine.dispose()
 
 
 def is_remote_uri(uri: str) -> bool:

@@ -23,15 +23,18 @@ from u2rle.data.appearance import (
 from u2rle.data.render import RealLook, Room, Style, render_room, wall_hits
 from u2rle.data.synthetic import open_synthetic
 
-SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "zind_sample"
-if not SAMPLE.is_dir():
-    SAMPLE = Path("/work/shared/data/zind_sample")
+from .conftest import zind_sample_root
+
+SAMPLE = zind_sample_root()  # the suite's one rule: $U2RLE_ZIND_SAMPLE, else ../shared/data/zind_sample
+needs_sample = pytest.mark.skipif(not SAMPLE.is_dir(), reason=f"ZInD sample not found at {SAMPLE}; "
+                                  "set U2RLE_ZIND_SAMPLE to a ZInD folder")
 # the by-room split of the accuracy study: train rooms 01, 02, 05, 07; test room 06
 OPTS = "selection=all;require_flat_ceiling=false;val_fraction=0.15;test_fraction=0.35;split_seed=2"
 SOURCE = f"zind:{SAMPLE};{OPTS}"
 ROOM = "000/floor_01/complete_room_01"  # the bonus room: a plain rectangle
 
 
+@needs_sample
 def test_bank_is_deterministic_and_cached(tmp_path: Path):
     a = build_bank(SOURCE, "train", [ROOM])
     b, path = open_bank(SOURCE, "train", [ROOM], tmp_path)
@@ -68,6 +71,7 @@ def test_unwrap_wall_reads_the_pixels_the_geometry_names():
     assert abs(int(tex[20, 16, 1]) - (lat + np.pi / 2) / np.pi * 255) <= 1.5
 
 
+@needs_sample
 def test_rendered_room_reproduces_its_own_walls(tmp_path: Path):
     """The sample room's own layout, camera and walls re-rendered from the bank = the photo."""
     bank, path = open_bank(SOURCE, "train", [ROOM], tmp_path)
@@ -108,6 +112,7 @@ def test_rendered_room_reproduces_its_own_walls(tmp_path: Path):
     assert err_shifted > 1.5 * err + 2.0, (err, err_shifted)  # a 40 cm misplacement is visible
 
 
+@needs_sample
 def test_protocol_refuses_a_bank_that_sees_the_test_rooms(tmp_path: Path):
     spec = f"zind:{SAMPLE},{OPTS.replace(';', ',')}"
     test_rooms = check_disjoint(build_bank(SOURCE, "train").rooms, spec)  # training rooms only: fine
@@ -125,6 +130,7 @@ def test_protocol_refuses_a_bank_that_sees_the_test_rooms(tmp_path: Path):
                        appearance_cache=str(tmp_path))  # a test room is not in the training split
 
 
+@needs_sample
 def test_spec_options_and_ratio(tmp_path: Path):
     spec = (f"synthetic:n=60,seed=0,appearance={SOURCE},appearance_ratio=0.5,"
             f"appearance_cache={tmp_path}")
@@ -206,6 +212,7 @@ def test_bank_from_a_horizonnet_folder(tmp_path: Path):
     assert len(bank.rooms) == 2 and len(bank.panos) == 2
 
 
+@needs_sample
 def test_real_camera_and_bank_are_part_of_the_render_key(tmp_path: Path):
     plain = open_synthetic(n=2, seed=0, cache_dir=str(tmp_path / "r"))
     cam = open_synthetic(n=2, seed=0, camera="real", cache_dir=str(tmp_path / "r"))

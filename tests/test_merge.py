@@ -274,7 +274,6 @@ def test_clip_depth_matches_metrics():
 
 # ---------------------------------------------------------------------------- optuna and import hygiene
 def test_optuna_search_is_deterministic():
-    pytest.importorskip("optuna")
     from pipelines.merge_search import optuna_search_policy
 
     pset = synthetic_prediction_set(n=4, width=64, seed=5)

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import os
 import sqlite3
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
 from pipelines.tracking import Tracker, _link_new, prepare_sqlite_store
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 def _schema(db: Path) -> tuple[list[tuple], str]:
@@ -79,3 +85,55 @@ def test_copy_never_clobbers(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dst", "src"]  # no temporary left behind
     dst.unlink()
     assert _link_new(src, dst) is True and dst.read_bytes() == b"template"
+
+
+
+_OPEN_AT = """
+import os, sys, time
+uri, start = sys.argv[1], float(sys.argv[2])
+while time.time() < start:  # every process leaves this loop within a millisecond of the others
+    time.sleep(0.0005)
+from pipelines.tracking import prepare_sqlite_store
+prepare_sqlite_store(uri)
+from mlflow.tracking import MlflowClient
+client = MlflowClient(uri)
+client.search_experiments()
+print(os.getpid(), client.create_experiment(f"e{os.getpid()}"))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("template", ["cold", "warm"])
+def test_four_processes_open_one_new_store_at_the_same_moment(tmp_path, template, monkeypatch):
+    """Plain MLflow clients started together on a new sqlite store fail (``duplicate column
+    name: step``, ``table _alembic_tmp_... already exists``: 3 of 4 failed in each try here);
+    every u2rle command prepares the store first, under its lock, so all four succeed: with the
+    schema template still to be built (cold: four processes build it at once) or cached (warm)."""
+    from mlflow.tracking import MlflowClient
+
+    monkeypatch.setenv("U2RLE_CACHE_DIR", str(tmp_path / "cache"))
+    if template == "warm":
+        prepare_sqlite_store(f"sqlite:///{tmp_path / 'first.db'}")  # builds the template
+    env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true", PYTHONPATH=str(REPO))
+    uri = f"sqlite:///{tmp_path / 'new.db'}"
+    start = time.time() + 8  # past every interpreter's start-up
+    procs = [subprocess.Popen([sys.executable, "-c", _OPEN_AT, uri, str(start)], env=env, cwd=tmp_path,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(4)]
+    created = {}
+    for p in procs:
+        out, err = p.communicate(timeout=180)
+        assert p.returncode == 0, err[-3000:]
+        pid, exp_id = out.split()
+        created[exp_id] = f"e{pid}"
+    got = {e.experiment_id: e.name for e in MlflowClient(uri).search_experiments()}
+    assert got == {"0": "Default", **created}
+
+
+def test_a_store_file_without_tables_is_initialised(tmp_path, cache):
+    """An empty file (a client that died before creating the tables) is brought up under the lock."""
+    from mlflow.tracking import MlflowClient
+
+    db = tmp_path / "empty.db"
+    db.touch()
+    prepare_sqlite_store(f"sqlite:///{db}")
+    assert _schema(db)[1] and MlflowClient(f"sqlite:///{db}").get_experiment("0").name == "Default"
