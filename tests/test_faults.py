@@ -8,6 +8,7 @@ import pickle
 import re
 import shlex
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -53,6 +54,9 @@ def _popen(args: list[str], env: dict[str, str], cwd: Path, log: Path) -> subpro
 def _runs(uri: str, experiment: str):
     from mlflow.tracking import MlflowClient
 
+    from pipelines.tracking import prepare_sqlite_store
+
+    prepare_sqlite_store(uri)  # waits on the store's lock while the driver creates it, never races it
     c = MlflowClient(uri)
     exp = c.get_experiment_by_name(experiment)
     return (c, []) if exp is None else (c, list(c.search_runs([exp.experiment_id], max_results=1000)))
@@ -127,7 +131,8 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.slow
 @pytest.mark.long
-def test_sigterm_stops_the_sweep_ends_runs_killed_and_resume_completes_them(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_sigterm_stops_the_sweep_ends_runs_killed_and_resume_completes_them(tmp_path, signum):
     space = _space(tmp_path, "sig", [2.0, 3.0, 4.0])
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     storage = tmp_path / "sweeps"
@@ -138,14 +143,14 @@ def test_sigterm_stops_the_sweep_ends_runs_killed_and_resume_completes_them(tmp_
         _wait(lambda: _trial_running_with_an_epoch(uri, "sig"), "a trial in progress", proc=driver, log=log)
         started = _descendants(driver.pid)  # Ray's processes and the trial's worker
         assert started
-        driver.send_signal(signal.SIGTERM)
+        driver.send_signal(signum)
         rc = driver.wait(timeout=120)
     finally:
         if driver.poll() is None:
             os.killpg(driver.pid, signal.SIGKILL)
     out = log.read_text()
-    assert rc == 128 + signal.SIGTERM, out[-3000:]
-    assert "stopped by SIGTERM" in out
+    assert rc == 128 + signum, out[-3000:]
+    assert f"stopped by {signal.Signals(signum).name}" in out
     args = _resume_args(out)
     assert args == ["sweep", "--resume", "sig", "--storage", str(storage.resolve()), "--tracking-uri", uri]
     _wait(lambda: not [p for p in started if _alive(p)], "the sweep's processes to exit", timeout=60)
@@ -211,10 +216,22 @@ def _server(tmp_path: Path, port: int) -> MlflowServer:
                         log_path=tmp_path / "server.log")
 
 
-def _assert_complete(url: str, experiment: str, n: int, restarted: bool = False) -> None:
+def _received(db: Path, run_id: str, key: str) -> list[float]:
+    """A metric's values in the order the server wrote them into its store (sqlite's rowid is
+    the insertion order), not the order of the timestamps the client attached."""
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        return [v for (v,) in con.execute("SELECT value FROM metrics WHERE run_uuid = ? AND key = ? ORDER BY rowid",
+                                          (run_id, key))]
+    finally:
+        con.close()
+
+
+def _assert_complete(url: str, experiment: str, n: int, restarted: bool = False, db: Path | None = None) -> None:
     """Every run ended FINISHED once, with every per-epoch and final metric, in order
     (``restarted``: trials stopped by the sweep's stop ran again and replayed their
-    cached epochs, so an epoch may be logged twice, never missing)."""
+    cached epochs, so an epoch may be logged twice, never missing). With ``db`` (the
+    server's store) the order is the order the server received them."""
     client, _ = _runs(url, experiment)
     parents, children = _children(url, experiment)
     assert [p.info.status for p in parents] == ["FINISHED"]
@@ -231,7 +248,14 @@ def _assert_complete(url: str, experiment: str, n: int, restarted: bool = False)
             else:
                 assert values == [1.0, 2.0]
             stamps = [m.timestamp for m in hist]
-            assert stamps == sorted(stamps)  # replayed in the order they were logged
+            assert stamps == sorted(stamps)  # the client's timestamps kept through the replay
+            if db is not None:  # and what the server received, in the order it received it
+                got = _received(db, c.info.run_id, f"{stage}/epoch")
+                if restarted:
+                    assert set(got) == {1.0, 2.0}, got
+                    assert all(b == a + 1 or b == 1.0 for a, b in zip(got, got[1:], strict=False)), got
+                else:
+                    assert got == [1.0, 2.0], got
         assert "val/depth_err_mean" in c.data.metrics and "merge/u_threshold" in c.data.metrics
         assert c.data.params["sampled.refine.loss.nu"] in ("2.0", "3.0")
 
@@ -262,7 +286,45 @@ def test_a_30s_tracking_outage_is_carried_by_the_client_retries(tmp_path):
         srv.stop()
     srv = _server(tmp_path, port).start()
     try:
-        _assert_complete(srv.url, "outage30", 2)
+        _assert_complete(srv.url, "outage30", 2, db=tmp_path / "server.db")
+    finally:
+        srv.stop()
+
+
+@pytest.mark.slow
+@pytest.mark.long
+def test_the_server_returns_while_the_sweep_runs_and_the_journal_is_replayed_in_order(tmp_path):
+    """An outage past the client's retries but within the deadline: calls are journaled while
+    trials keep training, and when the server answers again (the sweep still running) the
+    journal goes first, in order: the server's own store holds each metric in step order."""
+    port = free_port()
+    space = _space(tmp_path, "midsweep", [2.0, 3.0])
+    log = tmp_path / "driver.log"
+    env = _env(MLFLOW_HTTP_REQUEST_MAX_RETRIES="0", MLFLOW_HTTP_REQUEST_TIMEOUT="3")
+    srv = _server(tmp_path, port).start()
+    driver = None
+    try:
+        driver = _popen(["sweep", "--space", str(space), "--tracking-uri", srv.url, "--storage",
+                         str(tmp_path / "sweeps"), "--name", "mid", "--num-cpus", "1", "--no-test",
+                         "--tracking-deadline", "600"], env, tmp_path, log)
+        _wait(lambda: _trial_running_with_an_epoch(srv.url, "midsweep"), "a trial in progress", proc=driver,
+              log=log)
+        srv.stop()
+        _wait(lambda: "queueing in" in log.read_text(), "the driver to journal a call", timeout=120, proc=driver,
+              log=log)
+        srv = _server(tmp_path, port).start()  # back while trials still train
+        assert driver.poll() is None, "the sweep ended before the server came back: the test proves nothing"
+        assert driver.wait(timeout=400) == 0, log.read_text()[-3000:]
+    finally:
+        if driver is not None and driver.poll() is None:
+            os.killpg(driver.pid, signal.SIGKILL)
+        srv.stop()
+    out = log.read_text()
+    assert re.search(r"answers again: replayed [1-9]\d* queued calls", out), out[-3000:]
+    assert not (tmp_path / "sweeps" / "mid" / "tracking_queue" / "ops.jsonl").read_text().strip()
+    srv = _server(tmp_path, port).start()
+    try:
+        _assert_complete(srv.url, "midsweep", 2, db=tmp_path / "server.db")
     finally:
         srv.stop()
 
@@ -302,7 +364,7 @@ def test_an_outage_past_the_retry_budget_is_queued_stopped_at_the_deadline_and_r
                            capture_output=True, text=True, timeout=400)
         assert r.returncode == 0, r.stderr[-3000:]
         assert "replaying" in r.stderr
-        _assert_complete(srv.url, "outagelong", 2, restarted=True)
+        _assert_complete(srv.url, "outagelong", 2, restarted=True, db=tmp_path / "server.db")
         assert not queue.read_text().strip()  # everything was sent
     finally:
         srv.stop()
@@ -503,3 +565,62 @@ def test_outage_journal_survives_a_restart_and_keeps_order(tmp_path):
     assert len(again) == 0 and again.ops_path.read_text() == ""
     again.append("set_tags", ["abc123", {"a": "b"}])
     assert OutageQueue(tmp_path / "q").entries() == [(3, "set_tags", ["abc123", {"a": "b"}])]
+
+
+# --------------------------------------------------------------------------------------
+# One store, many processes
+# --------------------------------------------------------------------------------------
+def _health(port: int) -> bool:
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2) as r:
+            return r.status == 200
+    except OSError:
+        return False
+
+
+@pytest.mark.slow
+@pytest.mark.long
+def test_two_mlflow_servers_started_together_on_one_new_store_both_answer(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'NEW.db'}"
+    ports = [free_port(), free_port()]
+    cmds = [_popen(["mlflow-server", "--backend-store-uri", uri, "--port", str(p), "--artifacts-destination",
+                    str(tmp_path / f"art{p}")], _env(), tmp_path, tmp_path / f"server{p}.log") for p in ports]
+    try:
+        for p, cmd in zip(ports, cmds, strict=True):
+            _wait(lambda p=p: _health(p), f"the server on port {p}", timeout=180, proc=cmd,
+                  log=tmp_path / f"server{p}.log")
+    finally:
+        for cmd in cmds:
+            if cmd.poll() is None:
+                cmd.send_signal(signal.SIGTERM)
+        for cmd in cmds:
+            try:
+                cmd.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                os.killpg(cmd.pid, signal.SIGKILL)
+
+
+@pytest.mark.slow
+@pytest.mark.long
+@pytest.mark.parametrize("n", [2, 4])
+def test_sweeps_started_together_on_one_new_store_all_finish(tmp_path, n):
+    """The issue's command, n times at once on one new store (its own --storage and --experiment each)."""
+    uri = f"sqlite:///{tmp_path / 'NEW.db'}"
+    procs = [_popen(["sweep", "--trial-fn", "pipelines.stub_trial:stub_trial", "--space",
+                     str(ROOT / "search_spaces" / "debug.yaml"), "--tracking-uri", uri, "--storage",
+                     str(tmp_path / f"sweeps{i}"), "--experiment", f"exp{i}"], _env(), tmp_path,
+                    tmp_path / f"sweep{i}.log") for i in range(n)]
+    try:
+        for i, p in enumerate(procs):
+            rc = p.wait(timeout=600)
+            assert rc == 0, (tmp_path / f"sweep{i}.log").read_text()[-3000:]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+    for i in range(n):
+        parents, children = _children(uri, f"exp{i}")
+        assert [r.info.status for r in parents] == ["FINISHED"], i
+        assert children and all(c.info.status == "FINISHED" for c in children)

@@ -144,22 +144,27 @@ TRIAL = {"shared": {"data": "synthetic:n=6,seed=5,val_size=3,test_size=3", "widt
          "overlays": 0, "test": True}
 
 
-def _poison_test_split(monkeypatch):
-    """Test-split samples get other rooms' layouts (labels poisoned); other splits unchanged."""
+def _poison_test_split(monkeypatch) -> list[str]:
+    """Test-split samples get other rooms' layouts (labels poisoned) wherever they are opened:
+    at the data layer (:func:`u2rle.data.open_dataset`, under every ``open_spec`` of training,
+    validation, the merge search and evaluation alike); other splits unchanged. Returns the
+    list of specs opened with ``split=test``, filled as they are opened."""
     import u2rle.data as data
-    import u2rle.evaluate as evaluate
 
-    real = data.open_spec
+    real = data.open_dataset
+    opened: list[str] = []
 
-    def poisoned(spec, **kw):
-        samples = real(spec, **kw)
-        if kw.get("split") != "test":
+    def poisoned(name, root=None, **options):
+        samples = real(name, root, **options)
+        if options.get("split") != "test":
             return samples
-        other = real(spec.replace("seed=5", "seed=99"), **kw)
+        opened.append(f"{name}:{options}")
+        other = real(name, root, **{**options, "seed": int(options.get("seed", 0)) + 94})
         return [dataclasses.replace(s, polygon_m=o.polygon_m * 1.7, occluders_m=o.occluders_m)
                 for s, o in zip(samples, other, strict=True)]
 
-    monkeypatch.setattr(evaluate, "open_spec", poisoned)
+    monkeypatch.setattr(data, "open_dataset", poisoned)
+    return opened
 
 
 def test_trial_choices_never_read_test(tmp_path, monkeypatch):
@@ -168,8 +173,9 @@ def test_trial_choices_never_read_test(tmp_path, monkeypatch):
 
     cfg = from_dict(TrialConfig, json.loads(json.dumps(TRIAL)), "trial")
     clean = run_trial(cfg, tmp_path / "clean", cache_root=tmp_path / "cache-clean")
-    _poison_test_split(monkeypatch)
+    opened = _poison_test_split(monkeypatch)
     dirty = run_trial(cfg, tmp_path / "dirty", cache_root=tmp_path / "cache-dirty")
+    assert opened  # the test split was opened (by the final evaluation only: choices did not move)
     assert clean.policy == dirty.policy and clean.policy.u_threshold == 0.1  # the fixed one is kept
     for stage in ("initial", "refine"):
         a = json.loads((tmp_path / "cache-clean" / "stages" / clean.stage_keys[stage] / "metrics.json").read_text())
