@@ -5,6 +5,8 @@
     python benchmarks/bench_models.py train_memory --compression cphc
     python benchmarks/bench_models.py loader
     python benchmarks/bench_models.py model_cost
+    python benchmarks/bench_models.py replicas --replicas 2     # data-parallel training, 1 thread a replica
+    python benchmarks/bench_models.py efficiency --width 512    # MAC/s of predict and a training step vs matmul peak
 
 Each prints JSON records (name, value, unit, config, env, peak RSS) and writes them to --out.
 Times are medians of ``--repeats`` runs after a warm-up; every ratio is taken between
@@ -205,7 +207,8 @@ def case_train_memory(args) -> list[dict]:
     t = timed(step, args.repeats)
     name = "train_peak_rss_gb" if args.compression == "cphc" else f"train_peak_rss_gb/{args.compression}"
     cfg = {"backbone": "resnet50", "compression": args.compression, "input": f"{h}x{w}", "batch": 2,
-           "optimizer": "adam", "precision": "fp32", "target": "<= 4.3 GB" if args.compression == "cphc" else None}
+           "optimizer": "adam", "precision": "fp32", "target": "<= 4.3 GB" if args.compression == "cphc" else None,
+           "params_m": round(count_parameters(model) / 1e6, 2)}
     return [record(name, peak_rss_gb(), "GB", cfg, step_s=median(t), runs=t)]
 
 
@@ -322,19 +325,116 @@ def case_model_cost(args) -> list[dict]:
     return recs
 
 
+def case_replicas(args) -> list[dict]:
+    """Training samples/s of one stage with 1 and ``--replicas`` N replicas, the same global
+    batch, one thread per replica (``u2rle.train.train``, gloo on the CPU); the time is the
+    last epoch's training loop (no spawn, start-up or validation)."""
+    import dataclasses
+    import tempfile
+
+    from u2rle.model import ModelConfig
+    from u2rle.train import OptimConfig, TrainConfig, train
+
+    n_train, batch, width = 16, 8, 256
+    base = TrainConfig(stage="initial", data=f"synthetic:n={n_train},seed=0,val_size=1,test_size=1", width=width,
+                       model=ModelConfig(backbone="resnet18", compression="cphc"), workers=0, max_val_samples=1,
+                       optim=OptimConfig(epochs=2, batch_size=batch, lr=1e-4))
+    cfg = {"backbone": "resnet18", "compression": "cphc", "stage": "initial", "input": f"{width // 2}x{width}",
+           "global_batch": batch, "train_samples": n_train, "threads_per_replica": 1, "precision": "fp32",
+           "backend": "gloo", "timed": "last epoch's training loop"}
+    rates = {}
+    with tempfile.TemporaryDirectory(prefix="u2rle-bench-replicas-") as tmp:
+        for n in (1, args.replicas):
+            torch.set_num_threads(n)  # the replicas split the caller's threads: one each
+            res = train(dataclasses.replace(base, replicas=n), Path(tmp) / f"r{n}", progress=False)
+            rates[n] = n_train / res.history[-1]["time/train_s"]
+    torch.set_num_threads(1)
+    n = args.replicas
+    return [
+        record("train_replicas_samples_per_s/1", rates[1], "samples/s", {**cfg, "replicas": 1}),
+        record(f"train_replicas_samples_per_s/{n}", rates[n], "samples/s", {**cfg, "replicas": n}),
+        record(f"train_replicas_speedup/{n}", rates[n] / rates[1], "x", {**cfg, "replicas": n,
+               "meaning": f"{n} replicas / 1 replica training samples/s, same global batch, same run"}),
+    ]
+
+
+def matmul_peak_macs_per_s(dtype: torch.dtype, n: int = 1024, repeats: int = 3) -> float:
+    """The machine's measured peak: multiply-accumulates per second of an ``n x n`` matmul
+    in ``dtype`` at this process's threads (median of ``repeats`` after a warm-up)."""
+    a = torch.rand(n, n).to(dtype)
+    b = torch.rand(n, n).to(dtype)
+    t = timed(lambda: torch.mm(a, b), repeats)
+    return n ** 3 / median(t)
+
+
+def case_efficiency(args) -> list[dict]:
+    """Predict (both stages, batch 1, eval) and a training step (initial stage, batch 2,
+    forward + backward + Adam) as multiply-accumulates per second over the fp32 matmul
+    peak, same run, same threads. MACs: FlopCounterMode (conv, linear, matmul, their
+    backward) + the LSTM's gate products by hook (x 3 for forward + backward)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    w, h = args.width, args.width // 2
+    peak = {"fp32": matmul_peak_macs_per_s(torch.float32), "bf16": matmul_peak_macs_per_s(torch.bfloat16)}
+    kw = {"backbone": args.backbone, "compression": args.compression}
+    torch.manual_seed(0)
+    stages = [build_model(stage=s, **kw).eval() for s in ("initial", "refine")]
+    x1 = torch.rand(1, 3, h, w)
+    pred_macs = sum(sum(count_macs(m, x1).values()) for m in stages)
+
+    def predict():
+        with torch.no_grad():
+            for m in stages:
+                m(x1)
+
+    t_pred = median(timed(predict, args.repeats))
+    model = build_model(stage="initial", **kw)
+    opt = torch.optim.Adam(model.parameters(), 1e-4)
+    x2 = torch.rand(2, 3, h, w)
+    tgt = _targets(2, w)
+
+    def step():
+        model.train()
+        opt.zero_grad(set_to_none=True)
+        loss, _ = initial_loss(model(x2), tgt)
+        loss.backward()
+        opt.step()
+
+    with FlopCounterMode(display=False) as counter:
+        step()
+    lstm = count_macs(model.eval(), x2)["rnn"]  # the LSTM's forward gate products (not counted on the CPU)
+    train_macs = counter.get_total_flops() // 2 + 3 * lstm
+    t_step = median(timed(step, args.repeats))
+    cfg = {"backbone": args.backbone, "compression": args.compression, "input": f"{h}x{w}", "precision": "fp32",
+           "params_m": round(count_parameters(model) / 1e6, 2), "peak": "1024x1024 torch.mm, same run and threads",
+           "predict": "both stages, batch 1, eval, no merge", "train_step": "initial stage, batch 2, Adam"}
+    pred_rate, train_rate = pred_macs / t_pred, train_macs / t_step
+    return [
+        record("matmul_peak_gmac_per_s/fp32", peak["fp32"] / 1e9, "GMAC/s", cfg),
+        record("matmul_peak_gmac_per_s/bf16", peak["bf16"] / 1e9, "GMAC/s", cfg),
+        record("predict_efficiency_vs_matmul_peak", pred_rate / peak["fp32"], "fraction", cfg,
+               gmac=pred_macs / 1e9, seconds=t_pred),
+        record("train_step_efficiency_vs_matmul_peak", train_rate / peak["fp32"], "fraction", cfg,
+               gmac=train_macs / 1e9, seconds=t_step),
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("case", choices=["speed", "two_stage", "train_memory", "loader", "model_cost"])
+    ap.add_argument("case", choices=["speed", "two_stage", "train_memory", "loader", "model_cost", "replicas",
+                                         "efficiency"])
     ap.add_argument("--backbone", default="resnet50", choices=["resnet18", "resnet34", "resnet50"])
     ap.add_argument("--compression", default="cphc", choices=["hcm", "cphc", "cphc-attn"])
     ap.add_argument("--width", type=int, default=1024)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--replicas", type=int, default=2)
     ap.add_argument("--checkpoint-dir", type=Path, help="initial.pt / refine.pt to time trained weights")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     recs = {"speed": case_speed, "two_stage": case_two_stage, "train_memory": case_train_memory,
-            "loader": case_loader, "model_cost": case_model_cost}[args.case](args)
+            "loader": case_loader, "model_cost": case_model_cost, "replicas": case_replicas,
+            "efficiency": case_efficiency}[args.case](args)
     emit(recs, args.out)
     return 0
 

@@ -91,8 +91,9 @@ class HorizonNetWorker:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--horizonnet", type=Path, required=True, help="a checkout of sunset1995/HorizonNet")
-    ap.add_argument("--hn-python", default=os.environ.get("HORIZONNET_PYTHON", "/work/hn-venv/bin/python"),
-                    help="a Python with torch + torchvision for HorizonNet")
+    ap.add_argument("--hn-python", default=os.environ.get("HORIZONNET_PYTHON", sys.executable),
+                    help="a Python with torch + torchvision for HorizonNet (default: $HORIZONNET_PYTHON, else "
+                         "this one)")
     ap.add_argument("--panos", type=Path, default=_default_panos())
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--chunk", type=int, default=6, help="panoramas per alternation step")

@@ -33,18 +33,60 @@ def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
 
 
+CPU_FLAGS = ("amx_bf16", "amx_tile", "avx512f", "avx512_bf16", "avx512_vnni", "avx2", "fma")
+
+
+def git_commit() -> str:
+    """The measured code's revision (``u2rle.runtime.code_revision``: the commit, ``+dirty``
+    when ``u2rle/`` or ``pipelines/`` differ from it)."""
+    from u2rle.runtime import code_revision
+
+    return code_revision()
+
+
 def environment() -> dict[str, Any]:
+    """Where and from what a record was measured: commit, CPU and its vector flags, torch
+    build, threads, load (others' work on a shared machine)."""
     import torch
 
+    from u2rle.runtime import cpu_flags
+
+    flags = cpu_flags()
     return {
+        "commit": git_commit(),
         "torch": torch.__version__,
+        "torch_cuda": torch.version.cuda,
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "threads": torch.get_num_threads(),
         "cpu": cpu_model(),
+        "cpu_flags": [f for f in CPU_FLAGS if f in flags],
         "cores": os.cpu_count(),
         "python": platform.python_version(),
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        "loadavg_1m": round(os.getloadavg()[0], 2),  # others' work on a shared machine
+        "loadavg_1m": round(os.getloadavg()[0], 2),
+        "loadavg": [round(x, 2) for x in os.getloadavg()],
     }
+
+
+def portable(value: Any) -> Any:
+    """``value`` with absolute paths of this checkout, its parent folder, the temporary folder
+    and the home folder written relative (``.``, ``..``, ``$TMPDIR``, ``~``): records name no
+    machine's layout."""
+    import tempfile
+
+    if isinstance(value, dict):
+        return {k: portable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [portable(v) for v in value]
+    if isinstance(value, Path):
+        value = str(value)
+    if isinstance(value, str) and os.sep in value:
+        for prefix, name in ((str(ROOT), "."), (str(ROOT.parent), ".."), (tempfile.gettempdir(), "$TMPDIR"),
+                             (str(Path.home()), "~")):
+            value = value.replace(prefix + os.sep, name + os.sep)
+            if value == prefix:
+                value = name
+    return value
 
 
 def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> list[float]:
@@ -60,7 +102,7 @@ def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> list[float]:
 
 
 def record(name: str, value: float, unit: str, config: dict[str, Any], **extra: Any) -> dict[str, Any]:
-    rec = {"name": name, "value": value, "unit": unit, "config": config, **extra}
+    rec = {"name": name, "value": value, "unit": unit, "config": portable(config), **portable(extra)}
     rec.setdefault("env", environment())
     return rec
 

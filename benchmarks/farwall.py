@@ -3,12 +3,18 @@
     OMP_NUM_THREADS=1 python benchmarks/farwall.py                 # train + evaluate every variant
     OMP_NUM_THREADS=1 python benchmarks/farwall.py --only baseline,metric
     python benchmarks/farwall.py --report                          # tables -> docs/farwall.md
+    OMP_NUM_THREADS=1 python benchmarks/farwall.py --seed 0,1,2 --only combo_real   # the real-appearance recipe
 
 One initial stage is trained once and shared; each refinement variant is trained at the same
 budget (same rooms, epochs, batch, resolution) with the library's :func:`u2rle.train.train`,
 then scored on two test sets, the ``far`` profile's and the default profile's, per
 ground-truth depth bin: the initial stage, the refinement stage, the merge with the paper's
-policy (0.2 m / 5 m) and the merge with thresholds searched on the matching validation split.
+policy (0.2 m / 5 m), the merge with thresholds searched on the matching validation split
+(objective depth_err_mean) and the merge chosen by the safe selection (``far_depth_err_safe``:
+the best far-wall error with no 0-4 m bin more than 1 % worse than the initial stage's, on
+that validation split; :mod:`u2rle.objectives`). Both far profiles are scored: the
+procedural one and the same rooms wearing real appearance (home clutter, the real camera
+model, textures cut from the training rooms of the ZInD sample only).
 Resumable: a run's result is ``runs/farwall/results/<name>.json`` and is skipped when present;
 an interrupted training resumes from its ``last.pt``.
 
@@ -41,6 +47,8 @@ from u2rle.evaluate import cached_predictions  # noqa: E402
 from u2rle.inference import evaluate_model  # noqa: E402
 from u2rle.merge import MergePolicy, search_policy  # noqa: E402
 from u2rle.metrics import N_DEPTH_BINS, depth_bin_labels, evaluate_predictions, floor_depth_m  # noqa: E402
+from u2rle.objectives import OBJECTIVES  # noqa: E402
+from u2rle.selection import search_merge_policy  # noqa: E402
 from u2rle.tables import load_paper_tables, paper_table  # noqa: E402
 from u2rle.train import TrainConfig, model_from_checkpoint, train  # noqa: E402
 
@@ -52,11 +60,18 @@ TRAIN_N = 300
 TRAIN_DATA = f"synthetic:n={TRAIN_N},seed=0,val_size=40,test_size=10,{RENDER}"
 DEFAULT_VAL = f"{TRAIN_DATA},split=val"
 FAR_VAL = f"synthetic:n=40,seed=0,profile=far,val_size=40,split=val,{RENDER}"
-# test sets (and the validation split of the same spec, for the threshold search)
+# real appearance: textures from the ZInD sample's training rooms only (appearance_split
+# train; holdout refuses a bank holding any of its test rooms), home clutter, the real camera
+ZIND = os.environ.get("U2RLE_ZIND_SAMPLE", "/work/shared/data/zind_sample")
+REAL = f"clutter=home,camera=real,appearance=zind:{ZIND},appearance_split=train,holdout=zind:{ZIND}"
+# test sets (and the validation split of the same spec, for the threshold search); far_real
+# is the far profile's rooms of the same seed wearing real appearance (same geometry)
 EVAL_SETS = {
     "far": f"synthetic:n=100,seed=11,profile=far,val_size=40,test_size=100,{RENDER}",
     "default": f"synthetic:n=100,seed=12,val_size=40,test_size=100,{RENDER}",
+    "far_real": f"synthetic:n=100,seed=11,profile=far,val_size=40,test_size=100,{REAL},{RENDER}",
 }
+SAFE_OBJECTIVE = "far_depth_err_safe"  # the safe selection of the merge (u2rle.objectives)
 INITIAL_EPOCHS = 10
 EPOCHS = 6  # every refinement variant
 FAR40 = TRAIN_DATA.replace(",val_size", ",far_frac=0.4,val_size")
@@ -64,8 +79,11 @@ FAR_VAL_SELECT = ("select_metric=far_depth_err",)
 # 120 validation rooms of the far-rich training distribution (its own val stream: disjoint
 # from the training rooms and from both test sets), for choosing the refinement checkpoint
 FAR40_VAL = f"synthetic:n={TRAIN_N},seed=0,far_frac=0.4,val_size=120,split=val,{RENDER}"
+# the same rooms wearing real appearance: the real-appearance recipe trains and validates on them
+FAR40_REAL = FAR40.replace(f",{RENDER}", f",{REAL},{RENDER}")
+FAR40_REAL_VAL = FAR40_VAL.replace(f",{RENDER}", f",{REAL},{RENDER}")
 # the variants run for every seed of the seed study (--seed 1, 2, ...)
-SEED_VARIANTS = ("baseline", "combo", "combo_val", "combo_long")
+SEED_VARIANTS = ("baseline", "combo", "combo_val", "combo_long", "combo_real")
 # the seed variants docs/results.md prints in full (docs/farwall.md prints every one)
 RESULTS_VARIANTS = ("baseline", "combo_long")
 
@@ -118,6 +136,10 @@ def configure(seed: int, width: int = 256, initial_epochs: int = INITIAL_EPOCHS,
         "combo_long": (_refine(*warm, "loss.floor_weight=metric", "optim.schedule=cosine", *FAR_VAL_SELECT,
                                 data=FAR40, val=FAR40_VAL, epochs=2 * epochs),
                        "ours: combo_val with twice the epochs (cosine over 12)"),
+        "combo_real": (_refine(*warm, "loss.floor_weight=metric", "optim.schedule=cosine", *FAR_VAL_SELECT,
+                                "select_fallback=depth_err_mean", data=FAR40_REAL, val=FAR40_REAL_VAL),
+                       "ours: combo_val trained and validated on the same rooms wearing real appearance "
+                       "(home clutter, real camera)"),
         "combo_cold": (_refine("loss.floor_weight=metric", "optim.schedule=cosine", data=FAR40),
                        "ours: combo without the warm start (metric + far_frac 0.4 + cosine)"),
         "depth2": (_refine("loss.floor_weight=depth2"), "ours: |y^-y| (d^2+h^2)/h"),
@@ -221,13 +243,16 @@ def evaluate_run(refine_ckpt: Path) -> dict[str, Any]:
         val = cached_predictions(INITIAL_CKPT, refine_ckpt, spec, "val", cache, batch_size=16, device="cpu")
         paper = MergePolicy()
         search = search_policy(val, objective="depth_err_mean")
+        safe = search_merge_policy(val, SAFE_OBJECTIVE)  # the safe selection, on the same validation split
         rows = evaluate_predictions(test, paper)
         searched = evaluate_predictions(test, search.policy)["merged"]
         val_rows = evaluate_predictions(val, paper)
         out[set_name] = {
             "initial": _short(rows["initial"]), "refine": _short(rows["refine"]),
             "merged_paper": _short(rows["merged"]), "merged_searched": _short(searched),
+            "merged_safe": _short(evaluate_predictions(test, safe.policy)["merged"]),
             "searched_policy": search.policy.to_dict(), "searched_on": "val",
+            "safe_policy": safe.policy.to_dict(), "safe_fallback": safe.info.get("fallback"),
             "val": {"initial": _short(val_rows["initial"]), "refine": _short(val_rows["refine"])},
         }
     return out
@@ -328,17 +353,32 @@ def _summary_line(name: str, res: dict[str, Any], set_name: str) -> str:
     t = res["test"][set_name]
     ini = t["initial"]
     cells = [name]
-    for row in ("refine", "merged_paper", "merged_searched"):
-        r = t[row]
-        cells.append(f"{_mean_bins(r, FAR_BINS) / _mean_bins(ini, FAR_BINS):.2f}")
-    for row in ("merged_paper", "merged_searched"):
-        cells.append(f"{_mean_bins(t[row], NEAR_BINS) / _mean_bins(ini, NEAR_BINS):.3f}")
+    for row in ("refine", "merged_paper", "merged_searched", "merged_safe"):
+        r = t.get(row)
+        cells.append(f"{_mean_bins(r, FAR_BINS) / _mean_bins(ini, FAR_BINS):.2f}" if r else "–")
+    for row in ("merged_paper", "merged_searched", "merged_safe"):
+        r = t.get(row)
+        cells.append(f"{_mean_bins(r, NEAR_BINS) / _mean_bins(ini, NEAR_BINS):.3f}" if r else "–")
     wins = sum(t["refine"][f"depth_err_{k}m"] < ini[f"depth_err_{k}m"] for k in FAR_BINS)
     cells.append(f"{wins}/6")
     cells += [f"{100 * t[r]['iou2d']:.1f}" for r in ("initial", "refine", "merged_paper", "merged_searched")]
     p = t["searched_policy"]
     cells.append(f"{p['u_threshold']:g} / {p['distance_threshold']:g}")
+    cells.append(_policy_text(t["safe_policy"], t.get("safe_fallback")) if "safe_policy" in t else "–")
     return "| " + " | ".join(cells) + " |"
+
+
+def _policy_text(policy: dict[str, Any], fallback: str | None = None) -> str:
+    """``u / d`` in metres, or what a fallback policy is."""
+    if policy.get("mode") == "initial":
+        return "merge nothing" + (" (fallback)" if fallback else "")
+    return f"{policy['u_threshold']:g} / {policy['distance_threshold']:g}" + (f" ({fallback} fallback)"
+                                                                              if fallback else "")
+
+
+def selection_rule() -> str:
+    """The safe selection rule in words, from the objective registry."""
+    return f"`{SAFE_OBJECTIVE}`: {OBJECTIVES[SAFE_OBJECTIVE].rule()}"
 
 
 def report(results: dict[str, dict[str, Any]], dist: dict[str, Any] | None) -> str:
@@ -346,17 +386,22 @@ def report(results: dict[str, dict[str, Any]], dist: dict[str, Any] | None) -> s
     lines += ["### Settings", "", f"Initial stage (trained once, shared): `{' '.join(INITIAL)}`.", "",
               f"Training rooms: `{TRAIN_DATA}`. Test sets: " + ", ".join(
                   f"{k} `{v}` (split test; thresholds searched on its split val, objective depth_err_mean)"
-                  for k, v in EVAL_SETS.items()) + ".", ""]
+                  for k, v in EVAL_SETS.items()) + ".", "",
+              f"Safe selection (rows 'merged safe'): {selection_rule()}; searched on the test set's own "
+              "validation split.", ""]
     for set_name in EVAL_SETS:
+        have = {n: r for n, r in results.items() if set_name in r["test"]}
+        if not have:
+            continue
         lines += [f"### Summary, {set_name} test set", "",
                   "Ratios to the initial stage of the column-pooled mean depth error over 5–10 m (far) and "
                   "1–4 m (near); 'refine wins' = far bins (5..10) where the refinement stage beats the "
-                  "initial one; 2D IoU in %; the searched policy (u / d, metres).", "",
-                  "| variant | far: refine | far: merged paper | far: merged searched | near: merged paper "
-                  "| near: merged searched | refine wins | IoU initial | IoU refine | IoU merged paper "
-                  "| IoU merged searched | searched u / d |",
-                  "|---|" + "---:|" * 11]
-        lines += [_summary_line(n, r, set_name) for n, r in results.items()]
+                  "initial one; 2D IoU in %; the searched policy and the safe selection's (u / d, metres).", "",
+                  "| variant | far: refine | far: merged paper | far: merged searched | far: merged safe "
+                  "| near: merged paper | near: merged searched | near: merged safe | refine wins | IoU initial "
+                  "| IoU refine | IoU merged paper | IoU merged searched | searched u / d | safe u / d |",
+                  "|---|" + "---:|" * 14]
+        lines += [_summary_line(n, r, set_name) for n, r in have.items()]
         lines.append("")
     for name, res in results.items():
         own = " ".join(res["overrides"][len(SHARED):])
@@ -364,11 +409,16 @@ def report(results: dict[str, dict[str, Any]], dist: dict[str, Any] | None) -> s
                   f"best epoch {res['best'].get('epoch')} on {res['best'].get('metric')}; trained in "
                   f"{res['train_s']:.0f} s.", ""]
         for set_name in EVAL_SETS:
+            if set_name not in res["test"]:
+                continue
             t = res["test"][set_name]
             rows = {"Initial stage": t["initial"], "Refinement stage": t["refine"],
                     "Merged, paper 0.2 m / 5 m": t["merged_paper"],
                     f"Merged, searched {t['searched_policy']['u_threshold']:g} m / "
                     f"{t['searched_policy']['distance_threshold']:g} m": t["merged_searched"]}
+            if "merged_safe" in t:
+                rows[f"Merged, safe selection {_policy_text(t['safe_policy'], t.get('safe_fallback'))}"] = \
+                    t["merged_safe"]
             lines += [f"{set_name} test set:", "", paper_table(rows), ""]
         if res.get("curve"):
             lines += ["Learning curve (per epoch, " + res["curve"][0]["set"] + "): mean depth error by far bin, m",
@@ -438,29 +488,41 @@ def _pm(values: list[float], fmt: str = ".3f", scale: float = 1.0) -> str:
 
 
 ROWS = (("initial", "Initial stage"), ("refine", "Refinement stage"),
-        ("merged_paper", "Merged, paper 0.2 m / 5 m"), ("merged_searched", "Merged, searched on val"))
+        ("merged_paper", "Merged, paper 0.2 m / 5 m"), ("merged_searched", "Merged, searched on val"),
+        ("merged_safe", "Merged, safe selection on val"))
+MERGED = ("merged_paper", "merged_searched", "merged_safe")
 
 
 def seed_summary(by_seed: dict[int, dict[str, Any]]) -> dict[str, Any]:
-    """Per test set: per-row bin errors and IoU over seeds, the ratios and the target checks."""
+    """Per test set: per-row bin errors and IoU over seeds, the ratios and the target checks.
+
+    Only the test sets and rows every seed has (older results lack ``far_real`` and
+    ``merged_safe``)."""
     out: dict[str, Any] = {"seeds": sorted(by_seed)}
     for set_name in EVAL_SETS:
+        if not all(set_name in by_seed[s]["test"] for s in by_seed):
+            continue
         tests = [by_seed[s]["test"][set_name] for s in sorted(by_seed)]
+        names = [r for r, _ in ROWS if all(r in t for t in tests)]
         rows = {r: {"bins": [[t[r][f"depth_err_{k}m"] for t in tests] for k in range(1, N_DEPTH_BINS + 1)],
-                    "iou2d": [t[r]["iou2d"] for t in tests]} for r, _ in ROWS}
+                    "iou2d": [t[r]["iou2d"] for t in tests]} for r in names}
         ratios = {}
-        for r in ("refine", "merged_paper", "merged_searched"):
+        for r in [n for n in names if n != "initial"]:
             ratios[r] = {"far": [_mean_bins(t[r], FAR_BINS) / _mean_bins(t["initial"], FAR_BINS) for t in tests],
                          "near": [_mean_bins(t[r], NEAR_BINS) / _mean_bins(t["initial"], NEAR_BINS) for t in tests]}
-        mean = {r: [float(np.mean(v)) for v in rows[r]["bins"]] for r, _ in ROWS}
+        mean = {r: [float(np.mean(v)) for v in rows[r]["bins"]] for r in names}
         sd_init = [_stats(v)[1] for v in rows["initial"]["bins"]]
         refine_wins = [k for k in FAR_BINS if mean["refine"][k - 1] < mean["initial"][k - 1]]
         checks: dict[str, Any] = {"refine_better_every_far_bin": len(refine_wins) == len(FAR_BINS),
                                   "refine_wins": refine_wins}
-        for r in ("merged_paper", "merged_searched"):
+        for r in [n for n in MERGED if n in names]:
             worse = [k for k in range(1, N_DEPTH_BINS + 1)
                      if mean[r][k - 1] - mean["initial"][k - 1] > sd_init[k - 1]]
-            checks[r] = {"far_ratio": _stats(ratios[r]["far"]), "near_ratio": _stats(ratios[r]["near"]),
+            # every seed on its own: bins where the merge is worse than the initial stage at all
+            per_seed = [[k for k in range(1, N_DEPTH_BINS + 1)
+                         if t[r][f"depth_err_{k}m"] > t["initial"][f"depth_err_{k}m"]] for t in tests]
+            checks[r] = {"bins_worse_by_seed": per_seed,
+                         "far_ratio": _stats(ratios[r]["far"]), "near_ratio": _stats(ratios[r]["near"]),
                          "far_ok": _stats(ratios[r]["far"])[0] <= 0.75,
                          "near_ok": _stats(ratios[r]["near"])[0] <= 1.02,
                          "bins_worse_than_one_sd": worse,
@@ -495,6 +557,29 @@ def seed_overview(summary: dict[str, Any]) -> list[str]:
     return lines
 
 
+def profiles_overview(summary: dict[str, Any]) -> list[str]:
+    """Per variant, far profile and merge (paper, safe): ratios to the initial stage and, per
+    seed, the bins of 1..10 where the merge is worse than the initial stage."""
+    lines = ["| variant (seeds) | test set | merge | merged / initial, 5–10 m | 1–4 m | bins worse than initial, "
+             "per seed | 2D IoU merged / initial % |", "|---|---|---|---:|---:|---|---|"]
+    for name, sm in summary.items():
+        for set_name in ("far", "far_real"):
+            if set_name not in sm:
+                continue
+            c, rows = sm[set_name]["checks"], sm[set_name]["rows"]
+            for r in ("merged_paper", "merged_safe"):
+                if r not in c:
+                    continue
+                cr = c[r]
+                worse = "; ".join(f"s{s}: {', '.join(map(str, b)) or 'none'}"
+                                  for s, b in zip(sm["seeds"], cr["bins_worse_by_seed"], strict=True))
+                lines.append(f"| {name} ({', '.join(map(str, sm['seeds']))}) | {set_name} | {dict(ROWS)[r]} | "
+                             f"{cr['far_ratio'][0]:.2f} ± {cr['far_ratio'][1]:.2f} | "
+                             f"{cr['near_ratio'][0]:.3f} ± {cr['near_ratio'][1]:.3f} | {worse} | "
+                             f"{100 * np.mean(rows[r]['iou2d']):.1f} / {100 * np.mean(rows['initial']['iou2d']):.1f} |")
+    return lines
+
+
 def seed_report(by_variant: dict[str, dict[int, dict[str, Any]]],
                 names: tuple[str, ...] = SEED_VARIANTS) -> tuple[str, dict[str, Any]]:
     """The seed study's tables (Markdown: an overview of ``SEED_VARIANTS``, then the full
@@ -503,7 +588,9 @@ def seed_report(by_variant: dict[str, dict[int, dict[str, Any]]],
                                if by_variant.get(name)}
     lines = ["<!-- generated by `python benchmarks/farwall.py --report`; do not edit by hand -->", "",
              "Merged rows use the paper's fixed policy (0.2 m / 5 m); mean ± sample std over training seeds.", "",
-             *seed_overview(summary), ""]
+             *seed_overview({n: sm for n, sm in summary.items() if "far" in sm and "default" in sm}), "",
+             "Both far profiles (procedural, and the same rooms wearing real appearance), the paper's "
+             f"policy and the safe selection ({selection_rule()}):", "", *profiles_overview(summary), ""]
     for name in names:
         by_seed = by_variant.get(name, {})
         if not by_seed:
@@ -514,12 +601,12 @@ def seed_report(by_variant: dict[str, dict[int, dict[str, Any]]],
                   f"Training seeds {', '.join(map(str, sm['seeds']))}; mean ± sample std over seeds; "
                   f"`OMP_NUM_THREADS=1 python benchmarks/farwall.py --seed {','.join(map(str, sm['seeds']))} "
                   f"--only {name}`.", ""]
-        for set_name in EVAL_SETS:
+        for set_name in [s for s in EVAL_SETS if s in sm]:
             rows = sm[set_name]["rows"]
             lines += [f"{set_name} test set (mean depth error, m, by ground-truth depth bin; 2D IoU %):", "",
                       "| Model | " + " | ".join(str(k) for k in range(1, N_DEPTH_BINS + 1)) + " | 2D IoU (%) |",
                       "|---|" + "---:|" * (N_DEPTH_BINS + 1)]
-            for r, label in ROWS:
+            for r, label in [(r, label) for r, label in ROWS if r in rows]:
                 lines.append(f"| {label} | " + " | ".join(_pm(v, ".2f") for v in rows[r]["bins"])
                              + f" | {_pm(rows[r]['iou2d'], '.1f', 100)} |")
             if set_name == "far":
@@ -527,7 +614,7 @@ def seed_report(by_variant: dict[str, dict[int, dict[str, Any]]],
             c = sm[set_name]["checks"]
             lines += ["", "| ratio to the initial stage | far (5–10 m) | near (1–4 m) | bins worse than initial "
                       "by > 1 seed-std | IoU better |", "|---|---:|---:|---|---|"]
-            for r in ("merged_paper", "merged_searched"):
+            for r in [r for r in MERGED if r in c]:
                 cr = c[r]
                 lines.append(f"| {dict(ROWS)[r]} | {cr['far_ratio'][0]:.2f} ± {cr['far_ratio'][1]:.2f} | "
                              f"{cr['near_ratio'][0]:.3f} ± {cr['near_ratio'][1]:.3f} | "
@@ -589,7 +676,9 @@ def sweep_report(sweep_dir: Path) -> str:
     lines = [f"`{SWEEP_CMD}` ({summary.get('n_trials')} trials, {summary.get('n_errored')} errored, "
              f"{summary.get('stage_trainings')} stage trainings, {summary.get('wall_s', 0) / 60:.0f} min); MLflow "
              f"experiment `{summary.get('experiment')}`, the best trial chosen on validation "
-             f"(`{summary.get('objective', 'depth_err_mean')}` of the merge on far-rich validation rooms).", "",
+             f"(`{summary.get('objective', 'depth_err_mean')}` of the merge on far-rich validation rooms"
+             + (f": {OBJECTIVES[summary['objective']].rule()}" if summary.get("objective") in OBJECTIVES else "")
+             + ").", "",
              "| trial | nu | lambda | stretch max | u (m) | d (m) | val objective | val far_depth_err |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for d in sorted((sweep_dir / "trials").iterdir()):

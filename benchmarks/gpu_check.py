@@ -60,9 +60,10 @@ def _sync(device) -> None:
 
 def _loader_rate(cfg, ds, device, batches: int) -> float:
     """Samples/s of the DataLoader alone (after its first batch: worker start-up excluded)."""
+    from u2rle.distributed import Replica
     from u2rle.train import _loader
 
-    it = iter(_loader(ds, cfg, shuffle=True, epoch=0, device=device))
+    it = iter(_loader(ds, cfg, epoch=0, replica=Replica(device=device)))  # one process: the training loader
     next(it)
     t0, n = time.perf_counter(), 0
     for batch in itertools.islice(it, batches):
@@ -74,6 +75,7 @@ def _train_rate(cfg, ds, device, model, steps: int, warmup: int) -> dict[str, fl
     """Training samples/s over ``steps`` steps after ``warmup``; the share spent waiting for data."""
     import torch
 
+    from u2rle.distributed import Replica
     from u2rle.runtime import autocast_context
     from u2rle.train import _loader, _loss, _to_device
 
@@ -82,7 +84,7 @@ def _train_rate(cfg, ds, device, model, steps: int, warmup: int) -> dict[str, fl
 
     def batches():
         for epoch in itertools.count():
-            yield from _loader(ds, cfg, shuffle=True, epoch=epoch, device=device)
+            yield from _loader(ds, cfg, epoch=epoch, replica=Replica(device=device))
 
     it = batches()
     wait, t0, n = 0.0, 0.0, 0

@@ -59,6 +59,10 @@ def cases(quick: bool, horizonnet: str | None = None, hn_python: str | None = No
         ("train_memory_hcm", ["bench_models.py", "train_memory", "--compression", "hcm", "--repeats", "2"], False),
         ("loader", ["bench_models.py", "loader", "--workers", "1"], False),
         ("model_cost", ["bench_models.py", "model_cost"], False),
+        # data-parallel training: 2 gloo replicas (one thread each) against one, same global batch
+        ("train_replicas", ["bench_models.py", "replicas", "--replicas", "2"], False),
+        # model MAC/s against the machine's measured fp32 / bf16 matmul peak, same run and threads
+        ("efficiency", ["bench_models.py", "efficiency", "--width", "1024", *r], False),
         ("render", ["bench_render.py", "--width", "1024", "--n", "20" if quick else "40"], False),
         ("render_real", ["bench_render.py", "--width", "1024", "--n", "20" if quick else "40", "--appearance",
                          f"zind:{os.environ.get('U2RLE_ZIND_SAMPLE', ROOT.parent / 'shared/data/zind_sample')}"],

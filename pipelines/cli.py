@@ -111,6 +111,14 @@ def add_pipeline_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=5000)
     p.set_defaults(func=_cmd_mlflow_server)
 
+    from pipelines.serve_options import add_serve_arguments
+
+    p = sub.add_parser("serve", help="serve a registered model over HTTP on 127.0.0.1, with bounded requests",
+                       description="MLflow's scoring server (/invocations, /ping, /health, /version) for a u2rle "
+                                   "model, from this environment: request bodies and image sizes are bounded.")
+    add_serve_arguments(p)
+    p.set_defaults(func=_cmd_serve)
+
 
 def _raise_interrupt_on_sigterm() -> None:
     """SIGTERM stops a command like Ctrl-C does (its cleanup runs, its runs end KILLED)."""
@@ -173,9 +181,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     print(f"sweep {res.name}: {res.n_trials} trials ({res.n_errored} failed), "
           f"{res.stage_trainings} stage trainings, {res.wall_s:.0f} s")
     print(f"best trial: {res.best_trial_id}, policy {res.best_policy}")
-    if res.best_metrics:
-        print(f"  val objective {res.best_metrics.get('objective')}, "
-              f"val iou2d {res.best_metrics.get('val/iou2d')}")
+    if res.best_metrics:  # the method in one line: merged vs initial vs refinement on validation
+        from pipelines.progress import method_summary
+
+        print(f"  {method_summary(res.best_metrics)}")
     if res.test_metrics:
         print(f"  test depth_err_mean {res.test_metrics.get('test/depth_err_mean')}, "
               f"test iou2d {res.test_metrics.get('test/iou2d')}")
@@ -213,6 +222,12 @@ def _cmd_report(args: argparse.Namespace) -> int:
     html = build_report(args.experiment, uri, args.out)
     print(f"wrote {html} and {html.with_suffix('.md')}")
     return 0
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from pipelines.served_model import serve
+
+    return serve(args)
 
 
 def _cmd_mlflow_server(args: argparse.Namespace) -> int:

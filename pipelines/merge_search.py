@@ -10,9 +10,15 @@ Usage::
         --objective iou2d --method optuna --n-trials 200 --seed 0 --out runs/merge_search
     # smoke test on a small synthetic set (seconds, CPU)
     python -m pipelines.merge_search --smoke-test --out /tmp/merge_search
+    # the safe objective: best far-wall error with no 0-4 m bin worse than the initial stage
+    python -m pipelines.merge_search --predictions runs/val_predictions.npz \
+        --objective far_depth_err_safe --method grid --out runs/merge_search
 
 Both methods score with :class:`u2rle.merge.PolicyScorer`, so a grid cell and an Optuna
 trial at the same thresholds give the same number. Optuna lives here, not in ``u2rle/``.
+The grid method goes through :func:`u2rle.selection.search_merge_policy` (the trial's search),
+so constrained objectives (``far_depth_err_safe``) mark infeasible cells and fall back
+safely; Optuna searches the scorer's plain objectives only.
 """
 
 from __future__ import annotations
@@ -29,11 +35,11 @@ from u2rle.merge import (
     MergePolicy,
     PolicyScorer,
     PolicySearchResult,
-    search_policy,
 )
 from u2rle.metrics import MAX_DEPTH_M
-from u2rle.objectives import merge_objectives
+from u2rle.objectives import merge_objectives, policy_objectives
 from u2rle.predictions import PredictionSet, synthetic_prediction_set
+from u2rle.selection import search_merge_policy
 
 __all__ = ["optuna_search_policy", "main"]
 
@@ -107,7 +113,7 @@ def optuna_search_policy(
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--predictions", type=Path, help="PredictionSet .npz (see u2rle.predictions)")
-    ap.add_argument("--objective", choices=merge_objectives(), default="depth_err_mean")
+    ap.add_argument("--objective", choices=policy_objectives(), default="depth_err_mean")
     ap.add_argument("--method", choices=("grid", "optuna"), default="grid")
     ap.add_argument("--mode", choices=SEARCH_MODES, default="u2rle")
     ap.add_argument("--n-trials", type=int, default=100)
@@ -126,8 +132,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         pset = PredictionSet.load(args.predictions)
 
+    if args.method == "optuna" and args.objective not in merge_objectives():
+        ap.error(f"--method optuna searches {', '.join(merge_objectives())}; use --method grid for {args.objective}")
     if args.method == "grid":
-        result = search_policy(pset, args.objective, mode=args.mode)
+        result = search_merge_policy(pset, args.objective, mode=args.mode)
     else:
         result = optuna_search_policy(
             pset, args.objective, n_trials=args.n_trials, seed=args.seed, mode=args.mode

@@ -20,7 +20,8 @@ with the run's params; the package's ``u2rle_model.json`` records the run id too
 registered as ``u2rle-<experiment>`` (or the name given), and after a sweep the alias
 ``champion`` points at the best trial's version; the sweep's parent run gets the tags
 ``u2rle.model_uri`` (``models:/NAME/VERSION``), ``u2rle.model_name`` and ``u2rle.model_version``.
-Version tags: ``u2rle.code_revision``, ``u2rle.u2rle_version``, ``u2rle.trial_id`` (plus
+Version tags: ``u2rle.code_revision``, ``u2rle.u2rle_version``, ``u2rle.trial_id``,
+``u2rle.encoder_init.<stage>`` (e.g. ``efficientnet-lite0:imagenet``, a weights file, ``random``) (plus
 ``u2rle.sweep``, ``u2rle.variant``, ``u2rle.seed`` where they apply). Registering the
 same trial run twice reuses its version.
 """
@@ -103,6 +104,9 @@ def _mlflow_uris(tracking_uri: str, experiment_id: str | None = None) -> Iterato
     ``Model.log`` creates the logged model) at ours; restore them after."""
     import mlflow
 
+    from pipelines.tracking import prepare_sqlite_store
+
+    prepare_sqlite_store(tracking_uri)
     env = {k: os.environ.get(k) for k in ("MLFLOW_TRACKING_URI", "MLFLOW_REGISTRY_URI", "MLFLOW_EXPERIMENT_ID")}
     before = (mlflow.get_tracking_uri(), mlflow.get_registry_uri())
     mlflow.set_tracking_uri(tracking_uri)
@@ -137,10 +141,12 @@ def package_trial(trial_dir: str | Path, out_dir: str | Path, source: dict[str, 
     result = json.loads(result_path.read_text())
     configs = {s: load_yaml(trial_dir / f"{s}.yaml") for s in ("initial", "refine")
                if (trial_dir / f"{s}.yaml").is_file()}
-    metrics = {k: v for k, v in result.get("metrics", {}).items() if k.startswith(("val/", "test/", "objective"))}
-    src = {"trial_dir": str(trial_dir.resolve()), "trial_id": trial_dir.name, "metrics": metrics, **(source or {})}
+    metrics = {k: v for k, v in result.get("metrics", {}).items()
+               if k.startswith(("val/", "test/", "objective", "calib/"))}
+    src = {"trial_dir": str(trial_dir.resolve()), "trial_id": trial_dir.name, "metrics": metrics,
+           "selection": result.get("selection"), **(source or {})}  # the rule that chose the merge and checkpoints
     return write_package(out_dir, result["stages"]["initial"], result["stages"].get("refine"), result["policy"],
-                         configs, src)
+                         configs, src, calibration=result.get("calibration"))
 
 
 @functools.lru_cache(maxsize=4)
@@ -291,9 +297,25 @@ def save_model_folder(trial_dir: str | Path, out_dir: str | Path) -> Path:
 # --------------------------------------------------------------------------------------
 # Logging and registering
 # --------------------------------------------------------------------------------------
+def encoder_init_tags(meta: dict[str, Any]) -> dict[str, str]:
+    """``u2rle.encoder_init.<stage>``: the weights each stage's encoder started from (a
+    package file, a ``backbone_weights`` file or ``random``), from a package's u2rle_model.json."""
+    tags = {}
+    for stage, info in meta.get("stages", {}).items():
+        cfg = info.get("config") or {}
+        model = cfg.get("model") or {}
+        start = f"{model.get('backbone')}:{model['pretrained']}" if model.get("pretrained") else \
+            cfg.get("backbone_weights") or "random"
+        tags[f"u2rle.encoder_init.{stage}"] = str(start)
+    return tags
+
+
 def _client(tracking_uri: str):
     from mlflow.tracking import MlflowClient
 
+    from pipelines.tracking import prepare_sqlite_store
+
+    prepare_sqlite_store(tracking_uri)
     return MlflowClient(tracking_uri=tracking_uri, registry_uri=tracking_uri)
 
 
@@ -335,7 +357,8 @@ def log_trial_model(trial_dir: str | Path, tracking_uri: str, run_id: str, name:
             info = Model.log(None, mlflow.pyfunc, name=MODEL_NAME_IN_RUN, model_id=model.model_id,
                              registered_model_name=name, await_registration_for=60,
                              **_pyfunc_kwargs(pkg, Path(tmp)))
-            revision = json.loads((pkg / "u2rle_model.json").read_text())["code_revision"]
+            meta = json.loads((pkg / "u2rle_model.json").read_text())
+            revision = meta["code_revision"]
         model_id = info.model_id
         client.log_outputs(run_id, [LoggedModelOutput(model_id, step=0)])
         logged = client.get_logged_model(model_id)
@@ -344,7 +367,7 @@ def log_trial_model(trial_dir: str | Path, tracking_uri: str, run_id: str, name:
                                f"{experiment_id}")
         version = client.get_model_version(name, str(info.registered_model_version))
         vtags = {"u2rle.code_revision": revision, "u2rle.u2rle_version": __version__,
-                 "u2rle.trial_id": Path(trial_dir).name, **(tags or {})}
+                 "u2rle.trial_id": Path(trial_dir).name, **encoder_init_tags(meta), **(tags or {})}
         for k, v in vtags.items():
             client.set_model_version_tag(name, version.version, k, str(v))
     else:

@@ -9,8 +9,10 @@ row when a trial starts, finishes a stage epoch, ends or fails)::
     780a362c  TERMINATED  merged       -     0.3012     0.3012
 
 The driver's own tables and the trial processes' logs are Ray's verbose output (``u2rle
--v sweep``). :class:`Timings` collects named durations (MLflow calls, Ray start) for the
-overhead profile of ``benchmarks/bench_sweep.py``.
+-v sweep``). :func:`method_summary` is the sweep summary's line on the method: the best
+trial's merged model against its two stages on validation, and the share of columns merged.
+:class:`Timings` collects named durations (MLflow calls, Ray start) for the overhead profile
+of ``benchmarks/bench_sweep.py``.
 """
 
 from __future__ import annotations
@@ -19,14 +21,14 @@ import math
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from ray.tune import Callback
 
-__all__ = ["ConsoleTable", "Timings", "format_row", "HEADER"]
+__all__ = ["ConsoleTable", "Timings", "format_row", "method_summary", "HEADER"]
 
 COLUMNS = (("trial", 8, "<"), ("state", 10, "<"), ("stage", 8, "<"), ("epoch", 5, ">"), ("objective", 10, ">"),
            ("best", 10, ">"))
@@ -116,6 +118,49 @@ class ConsoleTable(Callback):
             msg = lines[-1].strip() if lines else ""
         self._print(format_row(_short(trial.trial_id), "ERROR", None, None, None, self.best)
                     + (f"  {msg[:160]}" if msg else ""))
+
+
+def _objective_of(metrics: Mapping[str, Any]) -> str:
+    """The name of the objective a trial's final ``objective`` is (the ``val/<name>`` equal to it)."""
+    from u2rle.objectives import OBJECTIVES
+
+    value = metrics.get("objective")
+    for name in OBJECTIVES:
+        if isinstance(value, (int, float)) and metrics.get(f"val/{name}") == value:
+            return name
+    return "depth_err_mean"
+
+
+def method_summary(metrics: Mapping[str, Any], objective: str | None = None) -> str:
+    """One line: a trial's merged model vs its initial and refinement stages on validation.
+
+    ``metrics`` is a trial's final result (``val/``, ``val_initial/``, ``val_refine/`` keys);
+    ``objective`` the name it was selected on (default: the one its ``objective`` equals)::
+
+        val depth_err_mean (lower is better): merged 0.8123 vs initial 0.8740 vs refinement 0.9012
+        (merged 7.1 % better than initial), 23.4 % of columns merged; iou2d 52.1 / 49.3 / 47.0 %
+    """
+    from u2rle.objectives import get_objective
+
+    name = objective or _objective_of(metrics)
+    spec = get_objective(name)
+    merged, initial, refine = (float(metrics.get(f"{p}/{name}", math.nan))
+                               for p in ("val", "val_initial", "val_refine"))
+    if math.isfinite(merged) and math.isfinite(initial) and initial != 0:
+        gain = spec.sign() * (initial - merged) / abs(initial)
+        verdict = (f"merged {100 * abs(gain):.1f} % {'better' if gain > 0 else 'worse'} than initial" if gain
+                   else "merged equal to initial")
+    else:
+        verdict = "merged vs initial: not comparable"
+    line = (f"val {name} ({'higher' if spec.higher_is_better else 'lower'} is better): merged {merged:.4f} vs "
+            f"initial {initial:.4f} vs refinement {refine:.4f} ({verdict})")
+    frac = metrics.get("val/merged_frac")
+    if isinstance(frac, (int, float)) and math.isfinite(frac):
+        line += f", {100 * frac:.1f} % of columns merged"
+    ious = [metrics.get(f"{p}/iou2d") for p in ("val", "val_initial", "val_refine")]
+    if name != "iou2d" and all(isinstance(v, (int, float)) for v in ious):
+        line += "; iou2d " + " / ".join(f"{100 * v:.1f}" for v in ious) + " %"
+    return line
 
 
 class Timings:

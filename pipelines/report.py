@@ -189,6 +189,9 @@ def _client(tracking_uri: str):
         db = Path(tracking_uri[len("sqlite:///"):])
         if not db.is_file():  # MlflowClient would quietly create an empty database there
             raise ValueError(f"no MLflow database at {db} (tracking URI {tracking_uri})")
+    from pipelines.tracking import prepare_sqlite_store
+
+    prepare_sqlite_store(tracking_uri)  # an older schema is upgraded once, under the store's lock
     return MlflowClient(tracking_uri=tracking_uri)
 
 
@@ -685,6 +688,19 @@ def _ablation_report(ctx: _Context, parent: _Run, slug: str) -> list[str]:
     return lines
 
 
+def _selection_text(objective: str, best: _Run) -> str:
+    """The selection rule (from the objective registry) and any fallback the best trial took."""
+    rule = OBJECTIVES[objective].rule() if objective in OBJECTIVES else f"validation {objective}"
+    notes = [text for key, text in (("merge/fallback", "no searchable policy was feasible: the safe fallback "
+                                     "(paper 0.2 m / 5 m or merge nothing) was taken"),
+                                    ("select/initial_fallback", "the initial stage's best.pt was chosen on its "
+                                     "select_fallback"),
+                                    ("select/refine_fallback", "the refinement stage's best.pt was chosen on its "
+                                     "select_fallback (its select metric is undefined on validation)"))
+             if _float(best.metrics.get(key)) == 1.0]
+    return f"- **Selection rule**: {rule}" + ("; " + "; ".join(notes) if notes else "")
+
+
 def _section(ctx: _Context, parent: _Run | None, trials: list[_Run]) -> tuple[str, list[str]]:
     """(heading, Markdown lines) of one parent run with its trials, or of the orphan trials."""
     slug = parent.run_id[:8] if parent is not None else "orphans"
@@ -716,6 +732,7 @@ def _section(ctx: _Context, parent: _Run | None, trials: list[_Run]) -> tuple[st
                   f"- **Merge policy**: {_policy_text(parent, best)}",
                   f"- **Objective**: validation {objective} ({'max' if higher else 'min'}) = "
                   f"{_num(best.objective)}"]
+        lines += [_selection_text(objective, best)]
         sampled = best.sampled()
         if sampled:
             lines += ["- **Best hyper-parameters**: " + ", ".join(f"`{_cell(k)}` = {_cell(v)}"

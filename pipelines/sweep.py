@@ -18,6 +18,14 @@ Ray Tune keeps its state in the bucket, the stage cache claims stages with lease
 trial folders are uploaded by the trial and fetched by the driver. SIGINT / SIGTERM (and a
 tracking outage past its deadline) stop the sweep cleanly: open MLflow runs end KILLED and
 :class:`SweepInterrupted` carries the exact resume command.
+
+Data-parallel stages (``shared.replicas: N``, :mod:`u2rle.distributed`): the space's
+``resources`` are per replica, and Tune reserves ``N`` times them for each trial, as one
+bundle on one node (:func:`trial_resources`). The trial process is rank 0 and spawns the
+other replicas inside that reservation (``torch.multiprocessing``; each takes the
+reserved CPUs / ``N`` threads, or one GPU). Ray stops them with the trial: its worker's
+child processes are killed when the worker exits, and each replica also exits when its
+parent is gone.
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ import contextlib
 import json
 import logging
 import os
+import random
 import shutil
 import signal
 import socket
@@ -640,8 +649,24 @@ def _scheduler(space: SearchSpace):
 # second, with the same 10 s budget as Ray's defaults (10 x 1000 ms): the raylet's first
 # connection to its object store often misses by a few milliseconds and then waited a whole
 # second (ray.init 3.4-3.6 s instead of 2.4-2.6 s in about one start in four here).
+LOCAL_RAY_START_ATTEMPTS = 3
 LOCAL_RAY_ENV = {"RAY_raylet_client_connect_timeout_milliseconds": "100",
                  "RAY_raylet_client_num_connect_attempts": "100"}
+
+
+def trial_resources(space: SearchSpace, overrides: list[str] | None = None) -> dict[str, float]:
+    """What Tune reserves for one trial: the space's ``resources`` (one replica's) times the
+    larger ``replicas`` of its two stages. A space may not sample ``replicas``: the
+    reservation is made before a trial's values are known."""
+    from u2rle.config import ConfigError
+
+    sampled = [d.key for d in space.params if d.key.rsplit(".", 1)[-1] == "replicas"]
+    if sampled:
+        raise ConfigError(f"{space.path}: space: {sampled[0]}: replicas cannot be sampled (Tune reserves a "
+                          f"trial's resources up front); set it in trial.shared or with --set")
+    cfg = space.trial_config({}, overrides or [])
+    n = max(cfg.stage_config("initial").replicas, cfg.stage_config("refine").replicas)
+    return {"cpu": space.resources.cpu * n, "gpu": space.resources.gpu * n}
 
 
 def _init_ray(address: str | None, num_cpus: int | None, verbose: int = 1) -> bool:
@@ -661,7 +686,20 @@ def _init_ray(address: str | None, num_cpus: int | None, verbose: int = 1) -> bo
         return False
     for key, value in LOCAL_RAY_ENV.items():  # read by the processes ray.init starts; a user's own setting wins
         os.environ.setdefault(key, value)
-    ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=bool(verbose), **quiet)
+    for attempt in range(1, LOCAL_RAY_START_ATTEMPTS + 1):
+        try:
+            ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=bool(verbose),
+                     **quiet)
+            return True
+        except Exception as exc:  # noqa: BLE001 - Ray raises a bare Exception for this
+            # Ray gives a new node's raylet a fixed 30 s to register with its GCS; on a loaded
+            # machine (several sweeps starting at once) it can miss that: start it afresh
+            if "timed out during startup" not in str(exc) or attempt == LOCAL_RAY_START_ATTEMPTS:
+                raise
+            log.warning("sweep: the local Ray instance did not start in time (try %d of %d): starting it again",
+                        attempt, LOCAL_RAY_START_ATTEMPTS)
+            ray.shutdown()
+            time.sleep(1.0 + random.random() * 4.0)  # spread the next tries of sweeps that started together
     return True
 
 
@@ -719,8 +757,12 @@ def _console(verbose: int, mode: str) -> tuple[int, list]:
     from pipelines.progress import ConsoleTable
 
     os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")  # read when mlflow is first imported
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # registering copies the model's files
     for name in ("mlflow", "alembic"):  # where it already was
         logging.getLogger(name).setLevel(logging.WARNING)
+    # Tune's TensorBoard logger warns for every NaN it is given (an epoch's metric that is
+    # undefined on its validation rooms, e.g. far-wall error without far walls): not news
+    logging.getLogger("tensorboardX").setLevel(logging.ERROR)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     return 0, [ConsoleTable(metric="objective", mode=mode)]
 
@@ -830,8 +872,7 @@ def run_sweep(
         base = {"space_path": str(Path(space_path).resolve()), "overrides": overrides, "sweep_dir": str(sweep_dir),
                 "log_level": logging.getLogger().level or None, "variants": variants or {},
                 "sweep_uri": sweep_loc.uri, "cache_uri": _cache_uri(stage_cache, saved), "trial_fn": trial_fn}
-        trainable = tune.with_resources(tune.with_parameters(tune_trial, base=base),
-                                        {"cpu": space.resources.cpu, "gpu": space.resources.gpu})
+        trainable = tune.with_resources(tune.with_parameters(tune_trial, base=base), trial_resources(space, overrides))
         callback = MlflowDriverCallback(tracking_uri, experiment, parent_id, base, extra_tags)
         callback._tracker = tracker  # the open client (not pickled with the experiment state)
         if resume:

@@ -17,7 +17,10 @@ Metric names (stable, also in MLflow): per epoch ``initial/train/loss``,
 ``val/area_err_pct``, ``val/sigma_coverage`` ... for the merged model, the same under
 ``val_initial/`` and ``val_refine/`` for each stage and ``val_paper/`` for the merge with
 the paper's fixed 0.2 m / 5 m policy, and ``merge/u_threshold``,
-``merge/distance_threshold``, ``merge/merged_frac``.
+``merge/distance_threshold``, ``merge/merged_frac``; ``calib/sigma_scale`` and
+``calib/coverage_68[_raw]``, ``calib/coverage_95[_raw]`` (the sigma's calibration on the
+validation rooms, :mod:`u2rle.calibration`, also in ``calibration.json`` and ``result.json``,
+and so in the packaged model).
 
 ``objective`` is the one number the sweep's searcher and scheduler see, comparable across
 trials at every step: the **merged validation objective** (``merge.objective``, its
@@ -48,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from pipelines.stage_cache import StageCache
+from u2rle.calibration import calibrate
 from u2rle.config import ConfigError, _merge, from_dict, load_yaml, save_config, to_dict
 from u2rle.evaluate import cached_predictions, write_report
 from u2rle.merge import (
@@ -57,18 +61,18 @@ from u2rle.merge import (
     MERGE_MODES,
     SEARCH_MODES,
     MergePolicy,
-    search_policy,
 )
 from u2rle.metrics import evaluate_predictions
-from u2rle.objectives import Objective, get_objective, merge_objectives
+from u2rle.objectives import Objective, add_constrained_values, get_objective, policy_objectives
 from u2rle.plots import plot_policy_heatmap
-from u2rle.selection import MergedSelector
+from u2rle.selection import MergedSelector, policy_value, search_merge_policy
 from u2rle.train import TrainConfig
 
 __all__ = ["MergeSection", "TrialConfig", "TrialResult", "run_trial", "evaluate_trial", "InjectedFailure"]
 
 log = logging.getLogger(__name__)
 
+CALIBRATION_WALL_PANOS = 8  # validation panoramas whose floor plans check the walls' ± (tens of ms each)
 PAPER_POLICY = {"u_threshold": DEFAULT_U_THRESHOLD_M, "distance_threshold": DEFAULT_DISTANCE_THRESHOLD_M}
 
 
@@ -98,7 +102,7 @@ class MergeSection:
     select_refine: str = "merged"
 
     def __post_init__(self) -> None:
-        get_objective(self.objective, "merge.objective", allowed=merge_objectives())
+        get_objective(self.objective, "merge.objective", allowed=policy_objectives())
         if self.mode not in MERGE_MODES:
             raise ValueError(f"merge.mode must be one of {MERGE_MODES}, got {self.mode!r}")
         if self.heads not in MERGE_HEADS:
@@ -242,11 +246,15 @@ def choose_policy(pset, m: MergeSection) -> tuple[MergePolicy, Any, dict[str, An
     """
     objective = m.objective_spec
     if m.mode in SEARCH_MODES:
-        search = search_policy(pset, objective=objective.name, u_grid=m.u_grid, d_grid=m.d_grid, mode=m.mode,
-                               fixed_u=m.u_threshold, fixed_d=m.distance_threshold, heads=m.heads)
-        return search.policy, search, search.merge_search_dict()
+        # one search for every objective (a constrained one marks infeasible cells, falls back safely)
+        search = search_merge_policy(pset, objective=objective.name, u_grid=m.u_grid, d_grid=m.d_grid,
+                                     mode=m.mode, fixed_u=m.u_threshold, fixed_d=m.distance_threshold,
+                                     heads=m.heads)
+        record = search.merge_search_dict()
+        record.update(rule=objective.rule(), fallback=search.info.get("fallback"))
+        return search.policy, search, record
     policy = MergePolicy(mode=m.mode, heads=m.heads)
-    score = evaluate_predictions(pset, policy)["merged"][objective.name]
+    score = policy_value(pset, policy, objective.name)
     record = {"objective": objective.name, "higher_is_better": objective.higher_is_better, "mode": m.mode,
               "split": "val", "u_grid": None, "d_grid": None, "scores": None,
               "fixed": {"u_threshold": None, "distance_threshold": None},
@@ -259,7 +267,7 @@ def _rows(pset, policy: MergePolicy) -> dict[str, dict[str, Any]]:
     rows = evaluate_predictions(pset, policy)
     paper = MergePolicy(**PAPER_POLICY, mode="u2rle", heads=policy.heads)
     rows["merged_paper"] = evaluate_predictions(pset, paper)["merged"]
-    return rows
+    return add_constrained_values(rows)  # constrained objectives' values (e.g. far_depth_err_safe) in each row
 
 
 def run_trial(
@@ -318,6 +326,13 @@ def run_trial(
                         cfg_init)
     policy, search, record = choose_policy(pset, m)
     rows = _rows(pset, policy)
+    # the sigma's coverage on these validation rooms, and its scale: packaged with the model
+    calibration = calibrate(pset, policy, rooms=_rooms(val_spec, val_split),
+                            max_wall_panos=CALIBRATION_WALL_PANOS).to_dict()
+    if val_spec.startswith("synthetic"):
+        log.warning("the sigma's calibration (scale %.2f) comes from synthetic validation rooms only: before "
+                    "reading the ± on real panoramas, measure it on real rooms (benchmarks/calibration.py, "
+                    "docs/calibration.md)", calibration["scale"])
 
     artifacts = []
     write_report(rows, work, title="validation: initial, refinement, merged",
@@ -325,6 +340,9 @@ def run_trial(
     artifacts += [str(work / "metrics.json"), str(work / "table.md"), str(work / "depth_error.png")]
     (work / "merge_search.json").write_text(json.dumps(record, indent=1))
     artifacts.append(str(work / "merge_search.json"))
+    (work / "calibration.json").write_text(json.dumps({"policy": policy.to_dict(), "calibration": calibration},
+                                                      indent=1))
+    artifacts.append(str(work / "calibration.json"))
     if search is not None:
         search.save(work / "policy_search.json")
         plot_policy_heatmap(search, work / "policy_heatmap.png")
@@ -343,6 +361,16 @@ def run_trial(
     metrics["cache/initial_trained"] = float(init.trained_here)
     metrics["cache/refine_trained"] = float(ref.trained_here)
     metrics["objective"] = float(rows["merged"][objective.name])
+    metrics["calib/sigma_scale"] = float(calibration["scale"])
+    for level in ("68", "95"):
+        metrics[f"calib/coverage_{level}_raw"] = float(calibration["coverage_raw"][level])
+        metrics[f"calib/coverage_{level}"] = float(calibration["coverage_calibrated"][level])
+    # which rule chose what: the merge (and its safe fallback), each stage's best.pt metric
+    selection = {"merge": objective.rule(), "merge_fallback": record.get("fallback"),
+                 "stages": _stage_selection({"initial": init.checkpoint, "refine": ref.checkpoint})}
+    metrics["merge/fallback"] = float(record.get("fallback") is not None)
+    for stage, sel in selection["stages"].items():
+        metrics[f"select/{stage}_fallback"] = float("fallback_reason" in sel)
     if config.test:
         tset = _predictions(cache, init.checkpoint, ref.checkpoint, f"pred-{init.key}-{ref.key}",
                             config.test_data or cfg_init.data, "test", cfg_init)
@@ -358,7 +386,8 @@ def run_trial(
     (work / "result.json").write_text(json.dumps({"metrics": metrics, "policy": policy.to_dict(),
                                                   "objective": objective.name,
                                                   "higher_is_better": objective.higher_is_better,
-                                                  "test_data": config.test_data,
+                                                  "test_data": config.test_data, "selection": selection,
+                                                  "calibration": calibration,
                                                   "stages": {"initial": str(init.checkpoint),
                                                              "refine": str(ref.checkpoint)}}, indent=2))
     if report is not None:
@@ -367,6 +396,23 @@ def run_trial(
                        {"initial": init.key, "refine": ref.key}, {"initial": init.trained_here,
                                                                    "refine": ref.trained_here},
                        artifacts, work, seconds)
+
+
+def _stage_selection(checkpoints: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Each stage's ``selection`` record from its ``metrics.json`` (metric used, fallback and why)."""
+    out = {}
+    for stage, ckpt in checkpoints.items():
+        path = Path(ckpt).parent / "metrics.json"
+        if path.is_file():
+            sel = json.loads(path.read_text()).get("selection", {})
+            out[stage] = {k: sel[k] for k in ("metric", "requested", "fallback_reason") if k in sel}
+    return out
+
+
+def _rooms(spec: str, split: str | None) -> str:
+    """Which rooms a calibration was measured on, for people: the data spec, split and kind."""
+    kind = "synthetic rooms" if spec.startswith("synthetic") else "real rooms"
+    return f"{spec}" + (f", split={split}" if split else "") + f" ({kind})"
 
 
 def _draw_overlays(pset, policy: MergePolicy, work: Path, n: int, spec: str, split: str | None) -> list[str]:

@@ -11,6 +11,15 @@ description: >
   distant walls. The study's
   other winning option, warm-starting the refinement stage from the trial's initial stage
   (refine_init: initial, ours), is set too.
+  Selection is safe by construction (issue 24): the merge and the refinement checkpoint are
+  chosen on far_depth_err_safe (u2rle/objectives.py), the lowest far-wall error of the
+  merge on validation subject to no 0-4 m depth bin more than 1 % worse than the initial
+  stage's; a sampled (u, d) pair that violates it is replaced by the better feasible one of
+  the paper's 0.2 m / 5 m and merging nothing (the trial records merge/fallback), so a
+  policy that switches the distance gate off to win far walls is never chosen. The ASHA
+  fidelity, the best trial, the registry and the report read the same objective. The
+  refinement stage falls back to depth_err_mean for best.pt if its validation rooms had no
+  wall beyond 5 m (select_fallback; refused otherwise).
   The corner weight lambda is searched for the refinement stage only, so every trial shares
   one initial stage (the stage cache trains it once). The best trial, chosen on validation,
   is scored on the far profile's test split (test_data), logged to the parent run as test/*.
@@ -30,7 +39,8 @@ trial:
     optim: {epochs: 12}
     loss: {floor_weight: metric}
     select_metric: far_depth_err
-  merge: {objective: depth_err_mean}
+    select_fallback: depth_err_mean
+  merge: {objective: far_depth_err_safe}
   refine_init: initial
   test_data: "synthetic:n=100,seed=11,profile=far,val_size=40,test_size=100"
   overlays: 1

@@ -12,6 +12,7 @@ trial:
     model: {backbone: resnet18, compression: cphc, rnn_hidden: 128, rnn_layers: 1}
     optim: {epochs: 8, batch_size: 2, lr: 0.0001}
     augment: {photometric: true}
+    select_fallback: depth_err_mean  # validation room 08 has no wall beyond 5 m: far_depth_err is undefined
     workers: 0
   initial: {init_checkpoint: runs/real_rooms/real/initial/last.pt}
   refine: {init_checkpoint: runs/real_rooms/real/refine/last.pt}

@@ -107,7 +107,7 @@ def test_ci_calls_exactly_the_two_commands():
     lines = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()
              if line.strip() and not line.lstrip().startswith("#")]
     # the README's two commands, then the minutes-long fault tests through the same test command
-    assert lines == ["set -euo pipefail", 'cd "$(dirname "$0")/.."', "bash run.sh", "bash tests/run.sh",
-                     "bash tests/run.sh -m long"]
+    assert lines == ["set -euo pipefail", 'cd "$(dirname "$0")/.."', "bash scripts/install_browser.sh",
+                     "bash run.sh", "bash tests/run.sh", "bash tests/run.sh -m long"]
     run = (ROOT / "run.sh").read_text()
     assert "scripts/setup_env.sh" in run and "sweep --space search_spaces/debug.yaml" in run

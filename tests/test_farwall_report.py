@@ -68,3 +68,47 @@ def test_seed_overview_prints_each_variants_checks(farwall):
     assert cells[0] == "combo (3)" and cells[1] == "0.50 ± 0.00" and cells[2] == "1.000 ± 0.000"
     assert cells[3] == "5, 6, 8, 9, 10 (5/6)"
     assert cells[4] == "none" and cells[5] == "75.0 / 70.0"
+
+
+def _result3(initial, refine, merged, safe, real=True):
+    t = {"initial": _row(initial, 0.7), "refine": _row(refine, 0.7), "merged_paper": _row(merged, 0.72),
+         "merged_searched": _row(merged, 0.72), "merged_safe": _row(safe, 0.73)}
+    test = {"far": t, "default": t}
+    if real:
+        test["far_real"] = t
+    return {"what": "x", "test": test}
+
+
+def test_both_profiles_every_bin_and_the_safe_rows(farwall):
+    ini = [0.1] * 4 + [0.5, 0.6, 0.8, 1.0, 1.2, 2.0]
+    mer = [0.1, 0.1, 0.1, 0.2] + [0.4, 0.5, 0.9, 0.9, 1.0, 1.5]  # worse in bins 4 and 7
+    safe = [0.1] * 4 + [0.4, 0.5, 0.7, 0.9, 1.0, 1.5]  # worse nowhere
+    sm = {"combo_real": farwall.seed_summary({0: _result3(ini, mer, mer, safe), 1: _result3(ini, mer, mer, safe)})}
+    assert set(sm["combo_real"]) == {"seeds", "far", "default", "far_real"}
+    c = sm["combo_real"]["far_real"]["checks"]
+    assert c["merged_paper"]["bins_worse_by_seed"] == [[4, 7], [4, 7]]
+    assert c["merged_safe"]["bins_worse_by_seed"] == [[], []]
+    lines = farwall.profiles_overview(sm)
+    body = [ln for ln in lines[2:] if "far_real" in ln]
+    assert len(body) == 2 and "s0: 4, 7; s1: 4, 7" in body[0] and "s0: none; s1: none" in body[1]
+    assert "Merged, safe selection on val" in body[1]
+    # older results (no far_real, no safe rows) are summarised on what they have
+    old = farwall.seed_summary({0: _result(ini, mer, mer)})
+    assert "far_real" not in old and "merged_safe" not in old["far"]["checks"]
+    text, _ = farwall.seed_report({"combo_real": {0: _result3(ini, mer, mer, safe)},
+                                   "baseline": {0: _result(ini, mer, mer)}}, names=("baseline", "combo_real"))
+    assert "far_real test set" in text and "far_depth_err_safe" in text and "0-4 m" in text
+    # combo_real: a bin table and a ratio table per test set (3 + 3), the overview's far and far_real rows
+    assert text.count("| Merged, safe selection on val |") == 8
+
+
+def test_summary_line_prints_the_safe_policy(farwall):
+    ini = [0.1] * 4 + [0.5, 0.6, 0.8, 1.0, 1.2, 2.0]
+    res = _result3(ini, ini, ini, ini)
+    for t in res["test"].values():
+        t["searched_policy"] = {"u_threshold": 0.3, "distance_threshold": 4.0, "mode": "u2rle"}
+        t["safe_policy"], t["safe_fallback"] = {"u_threshold": 0.2, "distance_threshold": 5.0, "mode": "u2rle"}, None
+    line = farwall._summary_line("v", res, "far_real")
+    assert line.count("|") == 16 and line.rstrip(" |").endswith("0.2 / 5")
+    res["test"]["far"]["safe_policy"], res["test"]["far"]["safe_fallback"] = {"mode": "initial"}, "merge nothing"
+    assert "merge nothing (fallback)" in farwall._summary_line("v", res, "far")

@@ -128,7 +128,12 @@ def test_json_schema_and_errors():
     data = floor_plan(floor, CAM_H, corner=corner, ceil_lat=ceil).to_json()
     json.dumps(data)
     assert set(data) == {"vertices_m", "vertex_columns", "n_corners", "area_m2", "perimeter_m", "walls",
-                         "ceiling_height_m", "camera_height_m", "method", "manhattan", "iou_to_columns", "frame"}
+                         "ceiling_height_m", "camera_height_m", "method", "manhattan", "iou_to_columns", "frame",
+                         "area_sigma_m2", "area_interval_m2", "area_interval_95_m2", "uncertainty"}
+    # without a sigma there is no ±: the keys are there, empty
+    assert data["area_interval_m2"] is None and data["uncertainty"] is None
+    assert all(w["distance_sigma_m"] is None and w["length_sigma_m"] is None for w in data["walls"])
+    assert all(w["distance_m"] is not None for w in data["walls"])
     assert len(data["vertices_m"]) == data["n_corners"] == len(data["walls"]) == len(data["vertex_columns"])
     ring = np.array(data["vertices_m"])
     assert shapely.Polygon(ring).area == pytest.approx(data["area_m2"], rel=1e-3)

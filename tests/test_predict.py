@@ -46,7 +46,7 @@ def test_predict_real_panorama_end_to_end(checkpoints, zind_root, tmp_path):
     assert data["stages"] == ["initial", "refine"]
     assert isinstance(data["merged"][0], bool)
     overlay = cv2.imread(str(out / f"{image.stem}_overlay.png"))
-    assert overlay.shape == (128, 256, 3)
+    assert overlay.shape == cv2.imread(str(image)).shape  # drawn on the input image, at its resolution
     assert cv2.imread(str(out / f"{image.stem}_topdown.png")) is not None
 
 

@@ -55,3 +55,19 @@ def test_max_mode_and_the_table_survives_pickling():
     assert pickle.loads(pickle.dumps(table)).best == 0.6
     assert format_row("abc", "RUNNING", None, 3, float("nan"), 12345.678).split() == [
         "abc", "RUNNING", "-", "3", "-", "1.235e+04"]
+
+
+def test_method_summary_compares_the_merge_with_both_stages():
+    from pipelines.progress import method_summary
+
+    m = {"objective": 0.8, "val/depth_err_mean": 0.8, "val_initial/depth_err_mean": 1.0,
+         "val_refine/depth_err_mean": 0.9, "val/merged_frac": 0.234, "val/iou2d": 0.5, "val_initial/iou2d": 0.4,
+         "val_refine/iou2d": 0.45}
+    assert method_summary(m) == (
+        "val depth_err_mean (lower is better): merged 0.8000 vs initial 1.0000 vs refinement 0.9000 "
+        "(merged 20.0 % better than initial), 23.4 % of columns merged; iou2d 50.0 / 40.0 / 45.0 %")
+    # the objective's direction: a higher IoU is better; a merge of nothing equals the initial stage
+    worse = method_summary({**m, "objective": 0.3, "val/iou2d": 0.3}, "iou2d")
+    assert "(merged 25.0 % worse than initial)" in worse and worse.endswith("columns merged")
+    same = method_summary({**m, "val/depth_err_mean": 1.0, "objective": 1.0, "val/merged_frac": 0.0})
+    assert "(merged equal to initial), 0.0 % of columns merged" in same

@@ -20,6 +20,7 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 import torch
 import yaml
@@ -155,6 +156,17 @@ def _served(model_uri: str, tracking_uri: str, log_path: Path):
             proc.wait(timeout=10)
 
 
+def _port_owner(url: str) -> int:
+    """The pid listening on ``url``'s port (``mlflow models serve`` runs its server in a child)."""
+    port = int(url.rsplit(":", 1)[1])
+    for proc in psutil.Process().children(recursive=True):
+        with contextlib.suppress(psutil.Error):
+            if any(c.laddr and c.laddr.port == port and c.status == psutil.CONN_LISTEN
+                   for c in proc.net_connections("tcp")):
+                return proc.pid
+    raise AssertionError(f"no process of this test listens on port {port}")
+
+
 def _post(url: str, rows: list[list]) -> tuple[int, dict, float]:
     body = json.dumps({"dataframe_split": {"columns": ["image", "camera_height_m"], "data": rows}}).encode()
     req = urllib.request.Request(url + "/invocations", data=body, headers={"Content-Type": "application/json"})
@@ -167,13 +179,26 @@ def _post(url: str, rows: list[list]) -> tuple[int, dict, float]:
 
 
 def test_served_model_answers_a_real_panorama_like_predict(sweep, zind_root, tmp_path):
+    from .test_bounded_inputs import peak_rss_kb, write_constant_png
+
     image = sorted((zind_root / "000" / "panos").glob("*.jpg"))[0]
     b64 = base64.b64encode(image.read_bytes()).decode("ascii")
+    huge = base64.b64encode(write_constant_png(tmp_path / "huge.png", 30000, 15000).read_bytes()).decode("ascii")
     with _served("models:/u2rle-served@champion", sweep["uri"], tmp_path / "serve.log") as (url, startup_s):
         status, answer, first_s = _post(url, [[b64, 1.5], [b64, None]])
         assert status == 200, answer
         status, _, second_s = _post(url, [[b64, 1.5]])
         bad_status, bad, _ = _post(url, [[b64, 1.5], ["not base64!", 1.5]])
+        # a 1.35 MB PNG of 30000x15000 pixels: refused from its header (plain `mlflow models serve`
+        # too: the limit is the model's), /ping answers after, the server's memory stays bounded
+        huge_status, huge_answer, huge_s = _post(url, [[b64, 1.5], [huge, 1.5]])
+        with urllib.request.urlopen(url + "/ping", timeout=5) as r:
+            assert r.status == 200
+        peak_kb = peak_rss_kb(_port_owner(url))
+    print(f"30000x15000 PNG refused in {huge_s:.2f} s; server peak RSS {peak_kb / 1024:.0f} MiB")
+    assert huge_status == 400 and "row 1: image of 30000x15000 pixels" in huge_answer["message"]
+    assert "limit of 100000000 pixels" in huge_answer["message"]
+    assert peak_kb < 2 * 2**20
     print(f"serve start-up {startup_s:.1f} s; 2-row request {first_s:.2f} s, 1-row request {second_s:.2f} s")
     assert bad_status == 400 and "row 1: image is not base64" in bad["message"]
     served, default_height = answer["predictions"]

@@ -75,7 +75,8 @@ def _write(tmp_path, text):
         ("search: {num_sample: 3}\n", r"bad\.yaml: search: unknown key 'num_sample'"),
         ("trial: {shared: {optim: {lrr: 1}}}\n", r"bad\.yaml: initial.optim: unknown key 'lrr'"),
         ("trial: {merge: {objective: speed}}\n",
-         r"merge\.objective: unknown objective .speed.; choose one of depth_err_mean, far_depth_err, iou2d"),
+         r"merge\.objective: unknown objective .speed.; choose one of depth_err_mean, far_depth_err, "
+         r"far_depth_err_safe, iou2d"),
         ("trial: {bogus: 1}\n", r"unknown key 'bogus'"),
         ("space: [1, 2\n", r"bad\.yaml: invalid YAML"),
         ("ablation: {variants: {x: {shared.model.compression: zip}}}\n", r"ablation\.variants\.x:.*compression"),

@@ -224,7 +224,7 @@ def test_two_nodes_claiming_one_stage_train_it_once(s3, tmp_path):
     assert results == [(False, True), (True, True)]  # one trained; the other downloaded its result
     names = ObjectStore(s3, "shared/cache").list("stages")
     assert len([n for n in names if n.endswith("/DONE")]) == 1
-    assert not [n for n in names if n.endswith((".claim", "last.pt"))]  # released, no leftovers
+    assert not [n for n in names if n.endswith((".claim", "last.pt")) or "/runs/" in n]  # released, no leftovers
 
 
 KILLABLE = textwrap.dedent("""
@@ -268,8 +268,10 @@ def test_a_killed_claimants_lease_expires_and_another_node_resumes(s3, tmp_path)
     key, _ = stage_key(cfg)
     store = ObjectStore(s3, "kill/cache")
     holder = json.loads(store.get_bytes(f"stages/{key}.claim")[0])
-    assert holder["pid"] == proc.pid  # the dead node's claim is still there
-    assert store.exists(f"stages/{key}/last.pt") and not store.exists(f"stages/{key}/DONE")
+    assert holder["pid"] == proc.pid  # the dead node's claim is still there, naming its published epoch
+    assert holder["state"]["epoch"] == 1 and store.exists(holder["state"]["files"]["last.pt"])
+    assert holder["state"]["files"]["last.pt"].startswith(f"stages/{key}/runs/{holder['token']}/")
+    assert not store.exists(f"stages/{key}/DONE")
 
     os.environ["U2RLE_LOCAL_CACHE"] = str(tmp_path / "other-node")  # another node, empty disk
     seen: list[int] = []
@@ -279,6 +281,7 @@ def test_a_killed_claimants_lease_expires_and_another_node_resumes(s3, tmp_path)
     assert entry.wait_s <= time.monotonic() - t0 and entry.wait_s < 30
     assert store.exists(f"stages/{key}/DONE") and not store.exists(f"stages/{key}.claim")
     assert len(json.loads(store.get_bytes(f"stages/{key}/metrics.json")[0])["epochs"]) == 2
+    assert not [n for n in store.list(f"stages/{key}") if n.startswith("runs/") or n == "last.pt"]  # cleaned up
     trained = StageCache(cache).trained_epochs(key)  # epoch 1 by the dead node, epoch 2 here: none twice
     assert [(r["epoch"], r["pid"]) for r in trained] == [(1, proc.pid), (2, os.getpid())]
 

@@ -9,8 +9,9 @@ Files, for a panorama ``NAME``:
 
 - ``NAME.geojson``: a FeatureCollection in metres, camera at the origin (the frame of
   :mod:`u2rle.geometry`: the image centre looks along +y): the floor ``Polygon`` (closed,
-  counter-clockwise, with area, perimeter, heights and the camera height assumed as
-  properties), one ``LineString`` per wall (length, kind) and the camera ``Point``. The
+  counter-clockwise, with area and its 68 % / 95 % intervals, perimeter, heights and the
+  camera height assumed as properties), one ``LineString`` per wall (length and distance
+  from the camera, each with its sigma, kind) and the camera ``Point``. The
   coordinates are local metres, not longitude / latitude.
 - ``NAME.glb``: the room as glTF binary: three meshes ``floor``, ``ceiling`` and
   ``walls`` sharing one material whose texture is the panorama (JPEG, as given). Every
@@ -85,9 +86,14 @@ def floor_plan_geojson(plan: FloorPlan, name: str | None = None, camera_height_a
     v = plan.vertices_m
     ring = [[_r(x), _r(y)] for x, y in v] + [[_r(v[0, 0]), _r(v[0, 1])]]
     lengths = plan.edge_lengths_m
+    fp = plan.to_json()  # the walls' and the area's ± (null without sigma), as in NAME.json
     floor_props = {
         "kind": "floor",
         "area_m2": _r(plan.area_m2),
+        "area_sigma_m2": fp["area_sigma_m2"],
+        "area_interval_m2": fp["area_interval_m2"],
+        "area_interval_95_m2": fp["area_interval_95_m2"],
+        "uncertainty": fp["uncertainty"],
         "perimeter_m": _r(plan.perimeter_m),
         "n_corners": plan.n_corners,
         "ceiling_height_m": _r(plan.ceiling_height_m),
@@ -111,6 +117,9 @@ def floor_plan_geojson(plan: FloorPlan, name: str | None = None, camera_height_a
             "type": "Feature", "id": f"wall-{i}",
             "geometry": {"type": "LineString", "coordinates": [[_r(a[0]), _r(a[1])], [_r(b[0]), _r(b[1])]]},
             "properties": {"kind": plan.edge_kinds[i], "index": i, "length_m": _r(lengths[i]),
+                           "length_sigma_m": fp["walls"][i]["length_sigma_m"],
+                           "distance_m": fp["walls"][i]["distance_m"],
+                           "distance_sigma_m": fp["walls"][i]["distance_sigma_m"],
                            "manhattan": bool(plan.edge_manhattan[i])},
         })
     features.append({"type": "Feature", "id": "camera", "geometry": {"type": "Point", "coordinates": [0.0, 0.0]},

@@ -30,6 +30,10 @@ wants a handful of corners. :func:`floor_plan` turns the per-column floor bounda
    of the break instead, giving two vertices joined by a radial edge (``kind``
    ``"occlusion"`` at a depth step: the part of the room the camera does not see).
 
+5. **How sure** (with a per-column ``sigma``): each edge's distance from the camera and
+   its length get a one-sigma ±, the area a 68 % / 95 % interval (:mod:`u2rle.uncertainty`;
+   the sigma scaled by a validation calibration, :mod:`u2rle.calibration`, when given).
+
 Nothing assumes right angles. ``manhattan=True`` snaps only the walls that are within
 ``manhattan_tol_deg`` of a common pair of perpendicular axes (the axes are the
 length-weighted mean of the wall directions modulo 90 degrees, and a wall is snapped only
@@ -45,13 +49,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import shapely
 
 from u2rle import geometry
 from u2rle.metrics import MAX_DEPTH_M, MIN_DEPTH_M, estimate_ceiling_height_m, iou_2d
+from u2rle.uncertainty import Z_68, Z_95, PlanUncertainty, edge_lines, plan_uncertainty
+
+if TYPE_CHECKING:  # pragma: no cover
+    from u2rle.calibration import Calibration
 
 __all__ = ["FloorPlanOptions", "FloorPlan", "floor_plan", "manhattan_axes"]
 
@@ -139,6 +147,8 @@ class FloorPlan:
         manhattan: whether snapping was asked for.
         width: the number of columns of the per-column layout.
         iou_to_columns: 2D IoU of this polygon with the per-column polygon it came from.
+        uncertainty: the walls' and the area's ± (:mod:`u2rle.uncertainty`) when the plan
+            was made with a ``sigma``, else ``None``.
     """
 
     vertices_m: np.ndarray
@@ -151,6 +161,7 @@ class FloorPlan:
     width: int
     iou_to_columns: float = math.nan
     options: FloorPlanOptions = field(default_factory=FloorPlanOptions, repr=False)
+    uncertainty: PlanUncertainty | None = field(default=None, repr=False)
 
     @property
     def n_corners(self) -> int:
@@ -176,11 +187,25 @@ class FloorPlan:
         return np.mod(cols + 0.5, self.width) - 0.5
 
     def to_json(self) -> dict[str, Any]:
-        """A JSON-ready dict (the ``"floor_plan"`` key of ``u2rle predict``'s output)."""
+        """A JSON-ready dict (the ``"floor_plan"`` key of ``u2rle predict``'s output).
+
+        Each wall has ``distance_m`` (perpendicular distance of its line from the camera) and
+        ``length_m``, with ``distance_sigma_m`` / ``length_sigma_m`` (one standard deviation,
+        calibrated when the plan's uncertainty was); the room has ``area_m2`` with
+        ``area_interval_m2`` (68 %: ``area -+ 1 sigma``) and ``area_interval_95_m2``. The sigmas
+        are ``null`` for a plan made without a per-column sigma; ``"uncertainty"`` says how
+        they were calibrated.
+        """
         v = self.vertices_m
         k = len(v)
         nxt = np.roll(v, -1, axis=0)
         lengths = self.edge_lengths_m
+        unc = self.uncertainty
+        dist = unc.distance_m if unc is not None else np.abs(edge_lines(v)[2])
+
+        def r4(x: float | None) -> float | None:
+            return None if x is None or not math.isfinite(x) else round(float(x), 4)
+
         walls = []
         for i in range(k):
             d = nxt[i] - v[i]
@@ -188,16 +213,22 @@ class FloorPlan:
                 "start": i,
                 "end": (i + 1) % k,
                 "length_m": round(float(lengths[i]), 4),
+                "length_sigma_m": None if unc is None else r4(unc.length_sigma_m[i]),
+                "distance_m": r4(dist[i]),
+                "distance_sigma_m": None if unc is None else r4(unc.distance_sigma_m[i]),
                 "direction_deg": round(float(np.degrees(np.arctan2(d[1], d[0]))), 3),
                 "kind": self.edge_kinds[i],
                 "manhattan": bool(self.edge_manhattan[i]),
             })
         ceil = self.ceiling_height_m
-        return {
+        out = {
             "vertices_m": [[round(float(x), 4), round(float(y), 4)] for x, y in v],
             "vertex_columns": [round(float(c), 3) for c in self.vertex_columns],
             "n_corners": k,
             "area_m2": round(self.area_m2, 4),
+            "area_sigma_m2": None if unc is None else r4(unc.area_sigma_m2),
+            "area_interval_m2": None if unc is None else [r4(x) for x in unc.area_interval_m2(Z_68)],
+            "area_interval_95_m2": None if unc is None else [r4(x) for x in unc.area_interval_m2(Z_95)],
             "perimeter_m": round(self.perimeter_m, 4),
             "walls": walls,
             "ceiling_height_m": None if not math.isfinite(ceil) else round(float(ceil), 4),
@@ -205,9 +236,17 @@ class FloorPlan:
             "method": self.method,
             "manhattan": bool(self.manhattan),
             "iou_to_columns": None if not math.isfinite(self.iou_to_columns) else round(self.iou_to_columns, 5),
+            "uncertainty": None if unc is None else {
+                "calibration_scale": round(unc.scale, 4), "profile": unc.profile,
+                "calibrated": bool(unc.calibration),
+                "calibration": unc.calibration,
+                "intervals": "one standard deviation (68.3 % if Gaussian); area_interval_95_m2: two",
+                "model": "first order: column depth sigma = sigma_lat (d^2 + h^2) / h; a wall's columns err "
+                         "together, walls independently (u2rle.uncertainty)"},
             "frame": "metres; camera at the origin; the image centre looks along +y; x = -sin(lon), "
                      "y = cos(lon); vertices counter-clockwise; edge i joins vertex i to vertex i+1",
         }
+        return out
 
 
 # --------------------------------------------------------------------------------------
@@ -622,6 +661,7 @@ def floor_plan(
     ceil_lat: np.ndarray | None = None,
     sigma: np.ndarray | None = None,
     options: FloorPlanOptions | None = None,
+    calibration: Calibration | None = None,
     **overrides: Any,
 ) -> FloorPlan:
     """The floor plan of one per-column layout.
@@ -633,7 +673,10 @@ def floor_plan(
             (then the corners come from the split loop alone).
         ceil_lat: ``(W,)`` ceiling-boundary latitude per column, for the ceiling height.
         sigma: ``(W,)`` standard deviation of ``floor_lat`` (radians), e.g. the initial
-            stage's; it widens the fit tolerances where the boundary is uncertain.
+            stage's; it widens the fit tolerances where the boundary is uncertain, and
+            gives the plan its ± (``uncertainty``, :mod:`u2rle.uncertainty`).
+        calibration: scales ``sigma`` for the ± (:class:`u2rle.calibration.Calibration`, by
+            the profile of this boundary's median depth); ``None``: the raw sigma.
         options: the :class:`FloorPlanOptions`; ``overrides`` replace single fields
             (``floor_plan(..., manhattan=True)``).
 
@@ -697,7 +740,7 @@ def floor_plan(
         poly = _douglas_peucker(cols)
         kinds, edge_flags = ["wall"] * len(poly), [False] * len(poly)
     raw = cols.points
-    return FloorPlan(
+    plan = FloorPlan(
         vertices_m=poly,
         edge_kinds=kinds,
         edge_manhattan=edge_flags,
@@ -709,3 +752,13 @@ def floor_plan(
         iou_to_columns=float(iou_2d(poly, raw)),
         options=opts,
     )
+    if sigma is not None:
+        scale, profile, record = 1.0, "raw", {}
+        if calibration is not None:
+            from u2rle.calibration import median_depth_m  # the profile's own definition of a room's size
+
+            scale, profile = calibration.scale_for(median_depth_m(lat, camera_height_m))
+            record = calibration.summary(profile)
+        plan.uncertainty = plan_uncertainty(plan, lat, np.asarray(sigma, np.float64).ravel(), camera_height_m,
+                                            scale, profile, record)
+    return plan

@@ -5,7 +5,9 @@ The folder is what the MLflow pyfunc model carries as its artifact ``u2rle`` (se
 
     <model>/artifacts/u2rle/       (or any folder holding these three files)
         u2rle_model.json           u2rle_version, code_revision, policy, width, both stage
-                                   configs, file names and SHA-256 of the weights, source
+                                   configs, file names and SHA-256 of the weights, source,
+                                   calibration (the sigma's coverage on validation and its
+                                   scale, :mod:`u2rle.calibration`; null when not measured)
         initial.pt                 initial-stage checkpoint (u2rle.train format)
         refine.pt                  refinement-stage checkpoint (absent for a one-stage model)
 
@@ -48,7 +50,8 @@ def _sha256(path: Path) -> str:
 
 
 def write_package(out_dir: str | Path, initial: str | Path, refine: str | Path | None, policy: dict[str, Any],
-                  configs: dict[str, Any] | None = None, source: dict[str, Any] | None = None) -> Path:
+                  configs: dict[str, Any] | None = None, source: dict[str, Any] | None = None,
+                  calibration: dict[str, Any] | None = None) -> Path:
     """Write a model folder; returns ``out_dir``.
 
     Args:
@@ -56,7 +59,10 @@ def write_package(out_dir: str | Path, initial: str | Path, refine: str | Path |
         policy: the merge policy (:meth:`u2rle.merge.MergePolicy.to_dict`).
         configs: the resolved training configs by stage (default: the checkpoints' own).
         source: where the model comes from (trial folder, run id, sweep...), kept as is.
+        calibration: the sigma's validation calibration
+            (:meth:`u2rle.calibration.Calibration.to_dict`), loaded with the model.
     """
+    from u2rle.calibration import Calibration
     from u2rle.merge import MergePolicy
     from u2rle.runtime import code_revision
     from u2rle.train import CHECKPOINT_FORMAT, load_checkpoint
@@ -64,6 +70,8 @@ def write_package(out_dir: str | Path, initial: str | Path, refine: str | Path |
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     MergePolicy.from_dict(policy)  # refuse a malformed policy now, not at load time
+    if calibration is not None:
+        Calibration.from_dict(calibration)  # likewise
     stages: dict[str, Any] = {}
     width = None
     for stage, ckpt_path in (("initial", initial), ("refine", refine)):
@@ -87,6 +95,7 @@ def write_package(out_dir: str | Path, initial: str | Path, refine: str | Path |
         "policy": policy if refine is not None else {"mode": "initial"},
         "stages": stages,
         "source": source or {},
+        "calibration": calibration,
         "input": "uint8 RGB 2:1 equirectangular panorama, resized to `width`; camera height in metres "
                  "(default 1.6) sets the scale",
     }
@@ -162,6 +171,7 @@ def load_predictor(path: str | Path, policy=None, **predictor_kw: Any):
     ``policy`` (a :class:`~u2rle.merge.MergePolicy`) replaces the packaged one;
     ``predictor_kw`` go to the Predictor (``device``, ``precision``, ``width``...).
     """
+    from u2rle.calibration import Calibration
     from u2rle.merge import MergePolicy
     from u2rle.predict import Predictor
     from u2rle.runtime import code_revision
@@ -174,6 +184,8 @@ def load_predictor(path: str | Path, policy=None, **predictor_kw: Any):
         if policy is None and "refine" in pkg.meta["stages"]:
             policy = MergePolicy.from_dict(pkg.meta["policy"])
         predictor_kw.setdefault("width", pkg.meta.get("width"))
+        if pkg.meta.get("calibration") is not None:
+            predictor_kw.setdefault("calibration", Calibration.from_dict(pkg.meta["calibration"]))
         return Predictor(pkg.weights("initial"), pkg.weights("refine"), policy, **predictor_kw)
     except (ValueError, KeyError, TypeError, RuntimeError) as exc:
         hint = "" if pkg.code_revision == here else (f"; this code is revision {here}: install u2rle at "

@@ -2,21 +2,28 @@
 
     u2rle predict room1.jpg room2.png panos/ --initial runs/initial/best.pt \\
         --refine runs/refine/best.pt --out predictions/ [--camera-height 1.6] [--policy policy.json] \\
+        [--calibration TRIAL/calibration.json] \\
         [--batch-size 4] [--precision auto|fp32|bf16] [--no-overlays]
 
 For each image ``NAME`` it writes ``NAME.json`` (per-column boundaries, depth, sigma and
 uncertainty, merged columns, floor polygon, area, heights, the merge policy),
-``NAME_overlay.png`` (the panorama with the floor and ceiling boundaries; uncertain
-columns marked in red ticks at the bottom, merged columns in orange) and
-``NAME_topdown.png`` (the floor polygon from above on a metre grid, with the ground
-truth when ``--gt`` gives a label). The JSON's ``"floor_plan"`` is the simplified floor
-plan of :mod:`u2rle.floorplan` (corners, walls, area, perimeter, heights; ``--manhattan``
-snaps the walls that are near right angles); ``--export geojson,glb,obj`` also writes
-``NAME.geojson``, ``NAME.glb`` and ``NAME.obj`` (+ ``NAME.mtl``, ``NAME_texture.jpeg``), see
-:mod:`u2rle.export`. A single panorama has no scale: distances assume the
-camera height given (default 1.6 m). Without ``--refine`` the initial stage alone is used.
-An image that cannot be read or is not 2:1 is reported and skipped; the exit code is 1
-when any image failed.
+``NAME_overlay.png`` (the input panorama at its own resolution, at least 1024 wide, with
+the floor and ceiling boundaries, the floor's ± 1 sigma band, the floor plan's corners in
+white; uncertain columns marked in red ticks under the horizon, merged columns in orange) and
+``NAME_topdown.png`` (the floor polygon from above on a metre grid, walls labelled with
+their length ± sigma, the area with its 68 % interval; with the ground truth when ``--gt``
+gives a label). Each wall of the floor plan carries its distance and length with a ±
+and the room its area interval (:mod:`u2rle.uncertainty`), from the initial stage's sigma
+scaled by the model's validation calibration (:mod:`u2rle.calibration`) when it has one.
+The JSON's ``"floor_plan"`` is the simplified floor plan of :mod:`u2rle.floorplan` (corners,
+walls, area, perimeter, heights; ``--manhattan`` snaps the walls that are near right
+angles); ``--export geojson,glb,obj`` also writes ``NAME.geojson``, ``NAME.glb`` and
+``NAME.obj`` (+ ``NAME.mtl``, ``NAME_texture.jpeg``), see :mod:`u2rle.export`;
+``--export html`` writes ``NAME.html``, a page that opens offline with the 3D room, the
+floor plan with its ± and the overlay, and ``index.html`` (:mod:`u2rle.viewer`).
+A single panorama has no scale: distances assume the camera height given (default 1.6 m).
+Without ``--refine`` the initial stage alone is used. An image that cannot be read or is
+not 2:1 is reported and skipped; the exit code is 1 when any image failed.
 
 A folder is read in background threads (decode + resize) while the network runs, in
 batches; the refinement stage runs only on the panoramas whose policy merges a column.
@@ -40,9 +47,11 @@ import shapely
 import torch
 
 from u2rle import geometry
+from u2rle.bounded_image import read_panorama_bounded
+from u2rle.calibration import Calibration
 from u2rle.data.horizonnet import corners_to_layout, read_label_cor
-from u2rle.data.sample import read_panorama, resize_panorama
-from u2rle.export import check_formats, write_exports
+from u2rle.data.sample import resize_panorama
+from u2rle.export import write_exports
 from u2rle.floorplan import FloorPlan, floor_plan
 from u2rle.inference import forward_images
 from u2rle.merge import MergePolicy, PolicySearchResult, uncertainty_m
@@ -50,6 +59,8 @@ from u2rle.metrics import MAX_DEPTH_M, estimate_ceiling_height_m, iou_2d
 from u2rle.model.fuse import fold_batchnorm, fuse_pointwise, pointwise_fusion_available
 from u2rle.runtime import resolve_device, resolve_precision
 from u2rle.train import model_from_checkpoint
+from u2rle.uncertainty import edge_lines
+from u2rle.viewer import check_formats, file_formats, write_index, write_room_page
 
 __all__ = ["Predictor", "LayoutPrediction", "load_policy", "predict_files", "collect_images", "iter_images",
            "write_outputs"]
@@ -58,6 +69,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_CAMERA_HEIGHT_M = 1.6
 SIMPLIFY_TOLERANCE_M = 0.05
+TOPDOWN_LABEL_MIN_M = 0.3  # walls shorter than this get no length label on the top-down plot
 
 
 def load_policy(path: str | Path | None) -> MergePolicy:
@@ -99,12 +111,14 @@ class LayoutPrediction:
     stages: list[str]
     corner: np.ndarray | None = None  # (W,) corner head, merged like the ceiling
     floor_plan: FloorPlan | None = None  # set by predict_files; made with the defaults otherwise
+    calibration: Calibration | None = None  # scales sigma for the floor plan's ± (None: raw sigma)
 
     def plan(self, manhattan: bool = False) -> FloorPlan:
         """The simplified floor plan (:func:`u2rle.floorplan.floor_plan`) of this prediction."""
         if self.floor_plan is None or self.floor_plan.manhattan != manhattan:
             self.floor_plan = floor_plan(self.floor_lat, self.camera_height_m, corner=self.corner,
-                                         ceil_lat=self.ceil_lat, sigma=self.sigma, manhattan=manhattan)
+                                         ceil_lat=self.ceil_lat, sigma=self.sigma, manhattan=manhattan,
+                                         calibration=self.calibration)
         return self.floor_plan
 
     def to_json(self) -> dict[str, Any]:
@@ -147,6 +161,8 @@ class Predictor:
         channels_last: NHWC tensors; ``None`` = on with bf16/fp16, off in fp32.
         always_refine: run the refinement stage even when the policy would merge no
             column of a panorama (by default that forward pass is skipped: same output).
+        calibration: the sigma's validation calibration (:mod:`u2rle.calibration`) for the
+            floor plan's ±; ``None``: the raw sigma.
 
     In bf16 / fp16 the BatchNorm layers are folded into their convolutions
     (:func:`u2rle.model.fuse.fold_batchnorm`), and in bf16 channels-last on the CPU each
@@ -161,7 +177,8 @@ class Predictor:
 
     def __init__(self, initial: str | Path, refine: str | Path | None = None, policy: MergePolicy | None = None,
                  width: int | None = None, device: str = "auto", precision: str = "fp32",
-                 channels_last: bool | None = False, always_refine: bool = False) -> None:
+                 channels_last: bool | None = False, always_refine: bool = False,
+                 calibration: Calibration | None = None) -> None:
         self.device = resolve_device(device)
         self.initial, ckpt = model_from_checkpoint(initial, self.device)
         if "sigma" not in self.initial.outputs:
@@ -174,6 +191,7 @@ class Predictor:
         self.precision = resolve_precision(precision, self.device)
         self.channels_last = (self.precision != "fp32") if channels_last is None else bool(channels_last)
         self.always_refine = always_refine
+        self.calibration = calibration
         for m in (self.initial, self.refine):
             if m is None:
                 continue
@@ -274,6 +292,7 @@ class Predictor:
             policy=self.policy.to_dict() if self.refine is not None else {"mode": "initial"},
             stages=stages,
             corner=corner,
+            calibration=self.calibration,
         )
 
 
@@ -281,26 +300,22 @@ class Predictor:
 # Pictures
 # --------------------------------------------------------------------------------------
 def draw_overlay(image: np.ndarray, pred: LayoutPrediction) -> np.ndarray:
-    """The panorama (resized to the prediction's width) with boundaries and marks, RGB."""
-    img = resize_panorama(image, pred.width).copy()
-    h = pred.width // 2
-    cols = np.arange(pred.width)
-    for lat, colour in ((pred.floor_lat, (40, 255, 40)), (pred.ceil_lat, (60, 160, 255))):
-        rows = geometry.lat_to_row(lat, h)
-        pts = np.stack([cols, np.clip(rows, 0, h - 1)], 1)
-        ok = np.isfinite(rows)
-        # split the polyline where it wraps or jumps by more than a quarter of the height
-        breaks = np.flatnonzero(np.abs(np.diff(rows)) > h / 4) + 1
-        for seg in np.split(np.arange(pred.width), breaks):
-            seg = seg[ok[seg]]
-            if len(seg) > 1:
-                cv2.polylines(img, [np.round(pts[seg]).astype(np.int32)], False, colour, 1, cv2.LINE_AA)
+    """The input panorama at its own resolution (at least 1024 wide) with the layout, RGB
+    (:func:`u2rle.plots.draw_layout_overlay`): boundaries, the floor's ± 1 sigma band,
+    uncertain and merged columns, the floor plan's corners."""
+    from u2rle.plots import draw_layout_overlay
+
+    plan = pred.floor_plan or pred.plan()
+    h = pred.camera_height_m
+    dist = np.linalg.norm(plan.vertices_m, axis=1)
+    ceil_h = plan.ceiling_height_m
+    corners = (plan.vertex_columns, geometry.depth_to_floor_lat(dist, h),
+               geometry.depth_to_ceil_lat(dist, h, ceil_h) if np.isfinite(ceil_h) else None)
+    scale = plan.uncertainty.scale if plan.uncertainty is not None else 1.0
+    band = (pred.floor_lat - scale * pred.sigma, pred.floor_lat + scale * pred.sigma)
     threshold = pred.policy.get("u_threshold")
-    if threshold is not None:
-        uncertain = pred.uncertainty_m > threshold
-        img[h - 6 : h - 3][:, uncertain] = (255, 40, 40)  # red ticks under the horizon: U > threshold
-    img[h - 3 : h][:, pred.merged] = (255, 160, 0)  # orange: taken from the refinement stage
-    return img
+    uncertain = pred.uncertainty_m > threshold if threshold is not None else None
+    return draw_layout_overlay(image, pred.floor_lat, pred.ceil_lat, pred.merged, uncertain, corners, band)
 
 
 def draw_topdown(pred: LayoutPrediction, path: Path, gt_polygon: np.ndarray | None = None, title: str = "") -> None:
@@ -316,9 +331,21 @@ def draw_topdown(pred: LayoutPrediction, path: Path, gt_polygon: np.ndarray | No
     ax.plot(p[:, 0], p[:, 1], color="tab:green", lw=1.5, label=f"prediction {pred.area_m2:.1f} m²")
     pts = [p]
     if pred.floor_plan is not None:
-        f = np.vstack([pred.floor_plan.vertices_m, pred.floor_plan.vertices_m[:1]])
+        fp = pred.floor_plan
+        f = np.vstack([fp.vertices_m, fp.vertices_m[:1]])
+        unc = fp.uncertainty
+        area = f"{fp.area_m2:.1f} m²" if unc is None else \
+            "{:.1f} m² ({:.1f}–{:.1f}, 68 %)".format(fp.area_m2, *unc.area_interval_m2())
         ax.plot(f[:, 0], f[:, 1], color="tab:red", lw=1, marker="o", ms=3,
-                label=f"floor plan: {pred.floor_plan.n_corners} corners, {pred.floor_plan.area_m2:.1f} m²")
+                label=f"floor plan: {fp.n_corners} corners, {area}" + ("; walls: length ± σ (m)" if unc else ""))
+        if unc is not None:  # each wall: length ± sigma (metres), at its middle, outside the room
+            _, normals, _, _ = edge_lines(fp.vertices_m)
+            for i, length in enumerate(fp.edge_lengths_m):
+                if fp.edge_kinds[i] != "wall" or length < TOPDOWN_LABEL_MIN_M:
+                    continue
+                mid = 0.5 * (f[i] + f[i + 1]) + 0.25 * normals[i]
+                ax.annotate(f"{length:.2f}±{unc.length_sigma_m[i]:.2f}", mid, ha="center", va="center",
+                            fontsize=6, color="tab:red")
     if gt_polygon is not None:
         q = np.vstack([gt_polygon, gt_polygon[:1]])
         area = abs(geometry.polygon_area(gt_polygon))
@@ -396,27 +423,29 @@ class LoadedImage:
     image: np.ndarray | None
     original_width: int = 0
     error: str | None = None
+    max_pixels: int | None = None  # the pixel limit it was read with (u2rle.bounded_image)
 
 
-def load_image(path: Path, index: int, width: int) -> LoadedImage:
-    """Read and resize one panorama; a bad file gives ``error`` instead of raising."""
+def load_image(path: Path, index: int, width: int, max_pixels: int | None = None) -> LoadedImage:
+    """Read and resize one panorama; a bad file gives ``error`` instead of raising, so does an
+    image beyond ``max_pixels`` (its size read before decoding, see :mod:`u2rle.bounded_image`)."""
     try:
-        img = read_panorama(path)
-        return LoadedImage(index, path, resize_panorama(img, width), img.shape[1])
+        img = read_panorama_bounded(path, max_pixels)
+        return LoadedImage(index, path, resize_panorama(img, width), img.shape[1], max_pixels=max_pixels)
     except (ValueError, OSError, cv2.error) as exc:
         return LoadedImage(index, path, None, error=str(exc))
 
 
 class _ImageFiles(torch.utils.data.Dataset):
-    def __init__(self, paths: Sequence[Path], width: int) -> None:
-        self.paths, self.width = list(paths), width
+    def __init__(self, paths: Sequence[Path], width: int, max_pixels: int | None = None) -> None:
+        self.paths, self.width, self.max_pixels = list(paths), width, max_pixels
 
     def __len__(self) -> int:
         return len(self.paths)
 
     def __getitem__(self, i: int) -> LoadedImage:
         cv2.setNumThreads(1)
-        return load_image(self.paths[i], i, self.width)
+        return load_image(self.paths[i], i, self.width, self.max_pixels)
 
 
 def _first(batch: list[LoadedImage]) -> LoadedImage:
@@ -424,7 +453,7 @@ def _first(batch: list[LoadedImage]) -> LoadedImage:
 
 
 def iter_images(paths: Sequence[Path], width: int, workers: int = 2, loader: str = "thread",
-                prefetch: int = 8) -> Iterator[LoadedImage]:
+                prefetch: int = 8, max_pixels: int | None = None) -> Iterator[LoadedImage]:
     """Decoded, resized panoramas in input order while the caller computes.
 
     ``loader="thread"``: a pool of ``workers`` threads (OpenCV releases the GIL while it
@@ -438,10 +467,10 @@ def iter_images(paths: Sequence[Path], width: int, workers: int = 2, loader: str
     """
     if workers <= 0 or len(paths) <= 1:
         for i, p in enumerate(paths):
-            yield load_image(p, i, width)
+            yield load_image(p, i, width, max_pixels)
         return
     if loader == "process":
-        yield from torch.utils.data.DataLoader(_ImageFiles(paths, width), batch_size=1, num_workers=workers,
+        yield from torch.utils.data.DataLoader(_ImageFiles(paths, width, max_pixels), batch_size=1, num_workers=workers,
                                                collate_fn=_first, prefetch_factor=max(1, prefetch // workers),
                                                multiprocessing_context="spawn")
         return
@@ -450,7 +479,7 @@ def iter_images(paths: Sequence[Path], width: int, workers: int = 2, loader: str
     with ThreadPoolExecutor(workers, thread_name_prefix="u2rle-decode") as pool:
         pending: deque[Future] = deque()
         for i, p in enumerate(paths):
-            pending.append(pool.submit(load_image, p, i, width))
+            pending.append(pool.submit(load_image, p, i, width, max_pixels))
             if len(pending) > prefetch:
                 yield pending.popleft().result()
         while pending:
@@ -468,6 +497,15 @@ def _batches(items: Iterator[LoadedImage], size: int) -> Iterator[list[LoadedIma
         yield batch
 
 
+def _input_image(loaded: LoadedImage) -> np.ndarray:
+    """The panorama at the file's own resolution, for the overlay (read again: the batch keeps
+    only the model-width image); the model-width one if the file cannot be read again."""
+    try:
+        return read_panorama_bounded(loaded.path, loaded.max_pixels)
+    except (ValueError, OSError, cv2.error):
+        return loaded.image
+
+
 def write_outputs(out: Path, loaded: LoadedImage, pred: LayoutPrediction, camera_height_m: float,
                   label: Path | None = None, overlays: bool = True, manhattan: bool = False,
                   export: Sequence[str] = ()) -> None:
@@ -476,11 +514,12 @@ def write_outputs(out: Path, loaded: LoadedImage, pred: LayoutPrediction, camera
     name = loaded.path.stem
     plan = pred.plan(manhattan)
     if export:  # textured with the panorama at the model's width
-        write_exports(plan, loaded.image, out, name, export)
+        write_exports(plan, loaded.image, out, name, file_formats(export))
     (out / f"{name}.json").write_text(json.dumps({"image": str(loaded.path), **pred.to_json()}, indent=1))
     if not overlays:
         return
-    cv2.imwrite(str(out / f"{name}_overlay.png"), cv2.cvtColor(draw_overlay(loaded.image, pred), cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(out / f"{name}_overlay.png"),
+                cv2.cvtColor(draw_overlay(_input_image(loaded), pred), cv2.COLOR_RGB2BGR))
     # a label's pixel coordinates refer to the original image's width
     gt_poly = read_gt_polygon(label, loaded.original_width, camera_height_m) if label else None
     draw_topdown(pred, out / f"{name}_topdown.png", gt_poly, title=name)
@@ -489,14 +528,17 @@ def write_outputs(out: Path, loaded: LoadedImage, pred: LayoutPrediction, camera
 def predict_files(predictor: Predictor, images: Sequence[str | Path], out_dir: str | Path,
                   camera_height_m: float = DEFAULT_CAMERA_HEIGHT_M, gt: str | Path | None = None, *,
                   batch_size: int | None = None, workers: int = 2, loader: str = "thread", overlays: bool = True,
-                  progress: bool = True, manhattan: bool = False, export: Sequence[str] = ()) -> dict[str, str]:
+                  progress: bool = True, manhattan: bool = False, export: Sequence[str] = (),
+                  max_pixels: int | None = None) -> dict[str, str]:
     """Run on image files and folders; returns ``{image: "ok" | error message}``; never stops on a bad image.
 
     Images are decoded and resized by :func:`iter_images` while the model runs, grouped in
     batches of ``batch_size`` (default :attr:`Predictor.default_batch_size`). ``progress``
     shows a bar over the images (tqdm; ``TQDM_DISABLE=1`` turns it off). ``manhattan``
     snaps the floor plan's near-right-angle walls; ``export`` names the files to write
-    besides the JSON (:data:`u2rle.export.EXPORT_FORMATS`).
+    besides the JSON (:data:`u2rle.viewer.PREDICT_FORMATS`). An image beyond ``max_pixels``
+    (default ``$U2RLE_MAX_PIXELS``, else 100 MP) is refused from its header, never decoded
+    (a JPEG is decoded reduced instead: :mod:`u2rle.bounded_image`).
     """
     export = check_formats(export)
     if not camera_height_m > 0:
@@ -511,7 +553,8 @@ def predict_files(predictor: Predictor, images: Sequence[str | Path], out_dir: s
 
     bar = tqdm(total=len(paths), unit="pano", desc="u2rle predict", **({} if progress else {"disable": True}))
     try:
-        for batch in _batches(iter_images(paths, predictor.width, workers, loader, prefetch=2 * size), size):
+        for batch in _batches(iter_images(paths, predictor.width, workers, loader, prefetch=2 * size,
+                                            max_pixels=max_pixels), size):
             good = [b for b in batch if b.error is None]
             for b in batch:
                 if b.error is not None:
@@ -526,6 +569,9 @@ def predict_files(predictor: Predictor, images: Sequence[str | Path], out_dir: s
                 try:
                     write_outputs(out, b, pred, camera_height_m, _gt_for(gt_path, b.path, len(paths)), overlays,
                                   manhattan, export)
+                    if "html" in export:  # after the JSON and the overlay, which the page shows
+                        write_room_page(out, b.path.stem, pred.plan(manhattan), b.image,
+                                        out / f"{b.path.stem}_overlay.png" if overlays else None)
                     status[str(b.path)] = "ok"
                     log.info("%s: area %.2f m², %d/%d columns merged", b.path, pred.area_m2, int(pred.merged.sum()),
                              pred.width)
@@ -534,4 +580,6 @@ def predict_files(predictor: Predictor, images: Sequence[str | Path], out_dir: s
             bar.update(len(batch))
     finally:
         bar.close()
+    if "html" in export:
+        write_index(out)
     return {str(p): status[str(p)] for p in paths if str(p) in status}

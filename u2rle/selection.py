@@ -9,22 +9,193 @@ outputs, searches the merge thresholds exactly as the trial does afterwards
 other, both fixed means no search) and returns the merged objective. Training uses it
 to pick ``best.pt`` (:func:`u2rle.train.train`'s ``selector``), the sweep reports it per
 refinement epoch as its one comparable metric (the fidelity of multi-fidelity search).
+
+:func:`search_merge_policy` is the one threshold search every caller uses (the trial, the
+selector, ``pipelines.merge_search``): a plain objective goes to
+:func:`u2rle.merge.search_policy`; a constrained one (:mod:`u2rle.objectives`, e.g.
+``far_depth_err_safe``) to :func:`search_safe_policy`, which marks infeasible cells and
+falls back to the paper's policy or to merging nothing. :func:`resolve_selection` refuses
+a checkpoint metric that is undefined on the validation data before training starts,
+or names the fallback used.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from u2rle.merge import SEARCH_MODES, MergePolicy, search_policy
-from u2rle.metrics import evaluate_predictions
-from u2rle.objectives import Objective, get_objective, merge_objectives
+from u2rle.merge import (
+    DEFAULT_DISTANCE_THRESHOLD_M,
+    DEFAULT_U_THRESHOLD_M,
+    SEARCH_MODES,
+    MergePolicy,
+    PolicyScorer,
+    PolicySearchResult,
+    best_cell,
+    search_policy,
+)
+from u2rle.metrics import MAX_DEPTH_M, depth_bin_labels, evaluate_predictions
+from u2rle.objectives import (
+    Objective,
+    add_constrained_values,
+    get_objective,
+    policy_objectives,
+    select_objectives,
+)
 from u2rle.predictions import PredictionSet
+from u2rle.scoring import FAR_DEPTH_M
 
-__all__ = ["MergedSelector"]
+__all__ = ["MergedSelector", "search_merge_policy", "search_safe_policy", "policy_value", "resolve_selection",
+           "SelectionUndefined"]
+
+
+class SelectionUndefined(ValueError):
+    """A selection objective has no value on the validation data (e.g. no wall beyond 5 m)."""
+
+
+def policy_value(pset: PredictionSet, policy: MergePolicy, objective: str) -> float:
+    """The objective of one policy on ``pset`` through the evaluator (constrained ones included)."""
+    obj = get_objective(objective, "objective", allowed=policy_objectives())
+    rows = add_constrained_values(evaluate_predictions(pset, policy))
+    return obj.value(rows["merged"], rows["initial"])
+
+
+def _bin_set(pset: PredictionSet, k: int) -> PredictionSet:
+    """``pset`` whose valid columns are those of depth bin ``k``: its ``depth_err_mean`` is that bin's error."""
+    return dataclasses.replace(pset, valid=pset.valid & (depth_bin_labels(pset.gt_depth_m) == k))
+
+
+def search_safe_policy(
+    pset: PredictionSet,
+    objective: str = "far_depth_err_safe",
+    u_grid: Sequence[float] | None = None,
+    d_grid: Sequence[float] | None = None,
+    mode: str = "u2rle",
+    max_depth_m: float = MAX_DEPTH_M,
+    fixed_u: float | None = None,
+    fixed_d: float | None = None,
+    heads: str = "floor",
+) -> PolicySearchResult:
+    """Grid search of a constrained objective: the best feasible cell, else a safe fallback.
+
+    The base objective's table comes from :func:`u2rle.merge.search_policy` (same grids,
+    same fixed thresholds); each near bin's merged error from a
+    :class:`u2rle.merge.PolicyScorer` on that bin's columns. Infeasible cells are NaN in
+    ``table`` (never chosen; blank in the heatmap) and ``info["feasible"]`` holds the
+    mask. Among the cells the fixed thresholds allow, the best feasible one is chosen;
+    when none is, the better feasible one of the paper's 0.2 m / 5 m and merging nothing
+    (``mode="initial"``, always feasible), recorded as ``info["fallback"]``.
+
+    Raises:
+        SelectionUndefined: the base objective has no column on ``pset`` (no far wall).
+    """
+    obj = get_objective(objective, "merge.objective", allowed=policy_objectives())
+    if obj.constraint is None:
+        raise ValueError(f"{objective} is not a constrained objective: use search_merge_policy")
+    base = search_policy(pset, obj.base, u_grid, d_grid, mode=mode, max_depth_m=max_depth_m, fixed_u=fixed_u,
+                         fixed_d=fixed_d, heads=heads)
+    if base.info.get("n_columns", 0) == 0:
+        raise SelectionUndefined(f"merge.objective {objective}: {obj.base} is undefined on these validation "
+                                 f"predictions (no column with ground truth >= {FAR_DEPTH_M:g} m)")
+    feasible = np.ones(base.table.shape, dtype=bool)
+    near: dict[str, Any] = {}
+    # the baselines' feasibility: never merge, always merge, the paper's policy (as PolicyScorer.baselines)
+    corners = {"initial": (math.inf, math.inf), "refine": (-math.inf, -math.inf),
+               "paper_default": (DEFAULT_U_THRESHOLD_M, DEFAULT_DISTANCE_THRESHOLD_M)}
+    corner_ok = dict.fromkeys(corners, True)
+    for k in obj.constraint.bins:
+        scorer = PolicyScorer(_bin_set(pset, k), "depth_err_mean", mode, max_depth_m=max_depth_m)
+        if scorer.n_columns == 0:
+            continue
+        init_err = scorer.baselines()["initial"]
+        feasible &= obj.constraint.bin_feasible(scorer.table(base.u_grid, base.d_grid), init_err)
+        for name, (u, d) in corners.items():
+            corner_ok[name] &= bool(obj.constraint.bin_feasible(scorer.table([u], [d])[0, 0], init_err))
+        near[str(k)] = {"initial": init_err, "n_columns": scorer.n_columns}
+    table = np.where(feasible & np.isfinite(base.table), base.table, np.nan)
+    allowed = np.ones(table.shape, dtype=bool)
+    if base.fixed["u_threshold"] is not None:
+        allowed &= (base.u_grid == base.fixed["u_threshold"])[:, None]
+    if base.fixed["distance_threshold"] is not None:
+        allowed &= (base.d_grid == base.fixed["distance_threshold"])[None, :]
+    fallback = None
+    if np.isfinite(table[allowed]).any():
+        j, k = best_cell(table, obj.higher_is_better, allowed)
+        policy, score = MergePolicy(float(base.u_grid[j]), float(base.d_grid[k]), mode=mode, heads=heads), \
+            float(table[j, k])
+    else:
+        candidates = [("paper", MergePolicy(DEFAULT_U_THRESHOLD_M, DEFAULT_DISTANCE_THRESHOLD_M, heads=heads)),
+                      ("merge nothing", MergePolicy(mode="initial", heads=heads))]
+        scored = [(name, pol, policy_value(pset, pol, objective)) for name, pol in candidates]
+        i = obj.best_index([v for _, _, v in scored])
+        fallback, policy, score = scored[0 if i is None else i]
+    baselines = {name: base.baselines[name] if ok else math.inf for name, ok in corner_ok.items()}
+    info = {**base.info, "base_objective": obj.base, "constraint": obj.rule(), "near_bins": near,
+            "rel_tol": obj.constraint.rel_tol, "feasible": feasible, "n_feasible": int(feasible.sum()),
+            "fallback": fallback}
+    return PolicySearchResult(policy=policy, score=float(score), table=table, u_grid=base.u_grid,
+                              d_grid=base.d_grid, objective=objective, higher_is_better=obj.higher_is_better,
+                              baselines=baselines, info=info, fixed=dict(base.fixed))
+
+
+def search_merge_policy(
+    pset: PredictionSet,
+    objective: str = "depth_err_mean",
+    u_grid: Sequence[float] | None = None,
+    d_grid: Sequence[float] | None = None,
+    mode: str = "u2rle",
+    max_depth_m: float = MAX_DEPTH_M,
+    fixed_u: float | None = None,
+    fixed_d: float | None = None,
+    heads: str = "floor",
+) -> PolicySearchResult:
+    """The merge-threshold search for any ``merge.objective`` (arguments of :func:`u2rle.merge.search_policy`)."""
+    obj = get_objective(objective, "merge.objective", allowed=policy_objectives())
+    fn = search_safe_policy if obj.constraint is not None else search_policy
+    return fn(pset, objective, u_grid, d_grid, mode=mode, max_depth_m=max_depth_m, fixed_u=fixed_u,
+              fixed_d=fixed_d, heads=heads)
+
+
+def _has_far_column(samples: Sequence[Any], width: int, far_depth_m: float = FAR_DEPTH_M) -> bool:
+    for s in samples:
+        depth = np.asarray(s.columns(width)[2], dtype=np.float64)
+        if np.any(np.isfinite(depth) & (depth >= far_depth_m)):
+            return True
+    return False
+
+
+def resolve_selection(
+    objective: Objective,
+    val_samples: Sequence[Any],
+    width: int,
+    fallback: str | None,
+    where: str = "validation data",
+) -> dict[str, Any] | None:
+    """Check that ``objective`` is defined on ``val_samples``, before training starts.
+
+    Returns ``None`` when it is (or there is no validation split: the last epoch is kept);
+    otherwise ``{"metric": fallback, "requested": name, "fallback_reason": ...}`` when a
+    ``fallback`` (a :func:`u2rle.objectives.select_objectives` name) is configured.
+
+    Raises:
+        SelectionUndefined: undefined and no fallback configured (or the fallback is
+            undefined as well).
+    """
+    if not len(val_samples) or objective.defined_on != "far" or _has_far_column(val_samples, width):
+        return None
+    reason = (f"{objective.name} is undefined on {where}: none of its {len(val_samples)} panoramas has a wall "
+              f"column at >= {FAR_DEPTH_M:g} m")
+    if fallback is None:
+        raise SelectionUndefined(f"select_metric: {reason}; refusing to train (best.pt would silently be the last "
+                                 "epoch): add far rooms to val_data or set select_fallback (e.g. depth_err_mean)")
+    fb = get_objective(fallback, "select_fallback", allowed=select_objectives())
+    if fb.defined_on == "far":
+        raise SelectionUndefined(f"select_fallback {fallback} is undefined too: {reason}")
+    return {"metric": fb.name, "requested": objective.name, "fallback_reason": reason}
 
 
 class MergedSelector:
@@ -51,7 +222,7 @@ class MergedSelector:
         fixed_d: float | None = None,
         initial_key: str | None = None,
     ) -> None:
-        self.objective: Objective = get_objective(objective, "merge.objective", allowed=merge_objectives())
+        self.objective: Objective = get_objective(objective, "merge.objective", allowed=policy_objectives())
         self.initial = initial
         self.mode = mode
         self.u_grid = None if u_grid is None else [float(x) for x in u_grid]
@@ -86,13 +257,13 @@ class MergedSelector:
         """``{"score", "u_threshold", "distance_threshold", "merged_frac"}`` for one epoch."""
         pset = self.with_refinement(outputs)
         if self.mode in SEARCH_MODES:
-            res = search_policy(pset, self.objective.name, self.u_grid, self.d_grid, mode=self.mode,
-                                fixed_u=self.fixed_u, fixed_d=self.fixed_d)
+            res = search_merge_policy(pset, self.objective.name, self.u_grid, self.d_grid, mode=self.mode,
+                                      fixed_u=self.fixed_u, fixed_d=self.fixed_d)
             self.last_search = res
             policy, score = res.policy, res.score
         else:
             policy = MergePolicy(mode=self.mode)
-            score = evaluate_predictions(pset, policy)["merged"][self.objective.name]
+            score = policy_value(pset, policy, self.objective.name)
         mask = policy.merge_mask(pset.init_floor_lat, pset.init_sigma_lat, pset.camera_height_m)
         return {"score": float(score), "u_threshold": policy.u_threshold,
                 "distance_threshold": policy.distance_threshold, "merged_frac": float(mask.mean())}

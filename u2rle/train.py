@@ -42,6 +42,7 @@ from u2rle.config import from_dict, save_config, to_dict
 from u2rle.data import open_spec
 from u2rle.data.augment import AugmentConfig
 from u2rle.data.targets import LayoutTargets
+from u2rle.distributed import Replica, launch, one_worker_batches
 from u2rle.losses import (
     DEFAULT_FLOOR_DELTA_M,
     DEFAULT_FLOOR_MAX_DEPTH_M,
@@ -49,9 +50,9 @@ from u2rle.losses import (
     initial_loss,
     refine_loss,
 )
-from u2rle.model import ModelConfig, build_model, load_backbone_weights, saved_model_config
-from u2rle.objectives import STAGE_DEFAULT_SELECT, get_objective
-from u2rle.runtime import autocast_context, code_revision, resolve_device, seed_everything
+from u2rle.model import ModelConfig, U2RLENet, build_model, encoder_init, load_backbone_weights, saved_model_config
+from u2rle.objectives import STAGE_DEFAULT_SELECT, get_objective, select_objectives
+from u2rle.runtime import autocast_context, code_revision, seed_everything
 
 __all__ = [
     "LossConfig",
@@ -153,8 +154,12 @@ class OptimConfig:
     grad_clip: float | None = 5.0
     warmup_steps: int = 0
     schedule: str = "constant"
+    encoder_lr_mult: float = 1.0  # the encoder's learning rate is lr x this (fine-tuning a pretrained one)
+    freeze_encoder_bn: bool = False  # keep the encoder's batch-norm statistics as they start (eval mode)
 
     def __post_init__(self) -> None:
+        if not self.encoder_lr_mult > 0:
+            raise ValueError(f"encoder_lr_mult must be positive, got {self.encoder_lr_mult}")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError("epochs and batch_size must be >= 1")
         if self.schedule not in ("constant", "cosine"):
@@ -181,6 +186,13 @@ class TrainConfig:
     ``select_metric``: the validation objective (:mod:`u2rle.objectives`) ``best.pt`` is
     chosen on, in its registered direction; ``None`` takes the stage's default
     (initial: ``depth_err_mean``; refinement: ``far_depth_err``, the walls it is for).
+    ``select_fallback``: the objective used instead when ``select_metric`` (or a merged
+    selector's objective) is undefined on the validation data, e.g. ``far_depth_err``
+    without a wall beyond 5 m; ``None`` refuses to train then
+    (:func:`u2rle.selection.resolve_selection`); ``metrics.json`` records which was used.
+    ``replicas``: data-parallel processes for this stage (:mod:`u2rle.distributed`);
+    ``optim.batch_size`` stays the global batch (a multiple of ``replicas``) and
+    ``optim.lr`` its learning rate; ``workers`` are each replica's loader processes.
     """
 
     stage: str = "initial"
@@ -199,10 +211,12 @@ class TrainConfig:
     max_train_samples: int | None = None
     max_val_samples: int | None = None
     select_metric: str | None = None
+    select_fallback: str | None = None
     backbone_weights: str | None = None
     init_checkpoint: str | None = None
     init_scope: str = "all"
     log_every: int = 10
+    replicas: int = 1
 
     def __post_init__(self) -> None:
         if self.stage not in ("initial", "refine"):
@@ -215,16 +229,22 @@ class TrainConfig:
             raise ValueError(f"precision must be 'fp32', 'bf16' or 'fp16', got {self.precision!r}")
         if self.workers < 0:
             raise ValueError("workers must be >= 0")
+        if self.replicas < 1 or self.optim.batch_size % self.replicas:
+            raise ValueError(f"replicas must be >= 1 and divide optim.batch_size (the global batch), got "
+                             f"replicas {self.replicas}, batch_size {self.optim.batch_size}")
         if self.select_metric is None:
             object.__setattr__(self, "select_metric", STAGE_DEFAULT_SELECT[self.stage])
-        get_objective(self.select_metric, "select_metric")  # an unknown name is refused, never replaced
+        get_objective(self.select_metric, "select_metric", allowed=select_objectives())  # never replaced
+        if self.select_fallback is not None:
+            get_objective(self.select_fallback, "select_fallback", allowed=select_objectives())
         if self.init_scope not in INIT_SCOPES:
             raise ValueError(f"init_scope must be one of {INIT_SCOPES}, got {self.init_scope!r}")
 
     def identity(self) -> dict[str, Any]:
-        """The fields that determine the trained weights (not where or how fast)."""
+        """The fields that determine the trained weights (not where or how fast: ``replicas``
+        follow one worker's recipe, :mod:`u2rle.distributed`)."""
         d = to_dict(self)
-        for k in ("device", "workers", "log_every"):
+        for k in ("device", "workers", "log_every", "replicas"):
             d.pop(k)
         return d
 
@@ -285,6 +305,7 @@ def save_checkpoint(path: Path, model: torch.nn.Module, cfg: TrainConfig, *, opt
         "code_revision": code_revision(),
         "config": to_dict(cfg),
         "model_config": to_dict(cfg.model),
+        "encoder_init": encoder_init(cfg.model, cfg.backbone_weights),  # which weights it started from
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "epoch": int(epoch),
         "step": int(step),
@@ -320,7 +341,7 @@ def model_from_checkpoint(path: str | Path, device: str | torch.device = "cpu") 
     """Rebuild the network from the checkpoint's own config and load its weights (eval mode)."""
     ckpt = load_checkpoint(path)
     mcfg = from_dict(ModelConfig, ckpt["model_config"], f"{path}: model_config")
-    model = build_model(mcfg)
+    model = U2RLENet(mcfg)  # its weights come from the checkpoint: no pretrained file is read
     missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
     if missing or unexpected:
         raise ValueError(f"{path}: weights do not match the architecture (missing {missing[:5]}, "
@@ -339,8 +360,10 @@ def _init_from(model: torch.nn.Module, cfg: TrainConfig) -> dict[str, list[str]]
     if cfg.init_scope == "shared":
         return _init_shared(model, ckpt, str(path))
     theirs = from_dict(ModelConfig, ckpt["model_config"], f"{path}: model_config")
-    if theirs != cfg.model:
-        diff = {k: (v, getattr(cfg.model, k)) for k, v in to_dict(theirs).items() if getattr(cfg.model, k) != v}
+    # where the checkpoint's encoder once started (model.pretrained) is not architecture
+    if dataclasses.replace(theirs, pretrained=None) != dataclasses.replace(cfg.model, pretrained=None):
+        diff = {k: (v, getattr(cfg.model, k)) for k, v in to_dict(theirs).items()
+                if getattr(cfg.model, k) != v and k != "pretrained"}
         raise ValueError(f"{path}: init_checkpoint architecture differs from this run's model: "
                          f"{{field: (checkpoint, run)}} = {diff}")
     model.load_state_dict(ckpt["state_dict"])
@@ -427,17 +450,21 @@ def _write_json(path: Path, obj: Any) -> None:
 # --------------------------------------------------------------------------------------
 # The loop
 # --------------------------------------------------------------------------------------
-def _loader(ds: LayoutTargets, cfg: TrainConfig, shuffle: bool, epoch: int, device: torch.device) -> DataLoader:
+def _loader(ds: LayoutTargets, cfg: TrainConfig, epoch: int, replica: Replica) -> DataLoader:
+    """The epoch's shuffled batches; with replicas, this replica's part of each of them."""
     gen = torch.Generator()
     gen.manual_seed(cfg.seed * 1_000_003 + epoch)  # the epoch's sample order, independent of other RNG use
+    if replica.world_size > 1:
+        parts = replica.shard(one_worker_batches(len(ds), cfg.optim.batch_size, gen))
+        return DataLoader(ds, batch_sampler=parts, num_workers=cfg.workers, pin_memory=replica.device.type == "cuda")
     return DataLoader(
         ds,
         batch_size=cfg.optim.batch_size,
-        shuffle=shuffle,
+        shuffle=True,
         num_workers=cfg.workers,
         generator=gen,
         drop_last=False,
-        pin_memory=device.type == "cuda",
+        pin_memory=replica.device.type == "cuda",
         persistent_workers=False,
     )
 
@@ -473,6 +500,121 @@ def _lr_at(cfg: OptimConfig, step: int, total: int) -> float:
     return lr
 
 
+def _param_groups(model: torch.nn.Module, cfg: OptimConfig) -> list[dict[str, Any]]:
+    """Adam's parameter groups: one, or with ``encoder_lr_mult != 1`` the rest then the
+    encoder, each with its ``lr_mult`` (the first group's lr is the one logged)."""
+    if cfg.encoder_lr_mult == 1.0:
+        return [{"params": list(model.parameters()), "lr_mult": 1.0}]
+    enc = {id(p) for p in model.encoder.parameters()}
+    return [{"params": [p for p in model.parameters() if id(p) not in enc], "lr_mult": 1.0},
+            {"params": list(model.encoder.parameters()), "lr_mult": cfg.encoder_lr_mult}]
+
+
+def _freeze_encoder_bn(net: torch.nn.Module) -> None:
+    """Put the encoder's batch-norm layers in eval mode: their running statistics stay as
+    they started (e.g. ImageNet's) and normalise with them; their affine weights still train."""
+    for m in getattr(net, "module", net).encoder.modules():  # net may be a DDP wrapper
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+
+
+def _open_data(cfg: TrainConfig, device: torch.device) -> tuple[list, list]:
+    """The training and validation samples of ``cfg`` (limited as configured)."""
+    train_samples = _limit(open_spec(cfg.data, split="train"), cfg.max_train_samples)
+    # an explicit val_data spec is opened as written; otherwise the data spec's val split
+    val_samples = _limit(open_spec(cfg.val_data) if cfg.val_data else open_spec(cfg.data, split="val"),
+                         cfg.max_val_samples)
+    if len(train_samples) == 0:
+        raise ValueError(f"training data {cfg.data!r} has no samples")
+    log.info("stage %s: %d train / %d val samples at %dx%d on %s (replicas %d)", cfg.stage, len(train_samples),
+             len(val_samples), cfg.width // 2, cfg.width, device, cfg.replicas)
+    return train_samples, val_samples
+
+
+def _resume(last_path: Path, cfg: TrainConfig, model: torch.nn.Module, optimizer: torch.optim.Optimizer
+            ) -> tuple[int, int, list[dict[str, Any]], dict[str, Any]]:
+    """Restore ``last.pt`` into ``model`` / ``optimizer`` / the RNGs; returns
+    ``(start_epoch, step, history, best)``. Refused when the config's identity differs."""
+    ckpt = load_checkpoint(last_path)
+    saved, mine = dict(ckpt["config"]), cfg.identity()
+    # a resumed run may be extended to more epochs; everything else must match
+    saved["optim"] = {**saved.get("optim", {}), "epochs": cfg.optim.epochs}
+    diff = sorted(k for k in mine
+                  if json.dumps(saved.get(k), sort_keys=True) != json.dumps(mine[k], sort_keys=True))
+    if diff:
+        raise ValueError(f"{last_path}: cannot resume, the config differs in {diff}")
+    model.load_state_dict(ckpt["state_dict"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    _set_rng_state(ckpt["rng"])
+    log.info("resumed from %s at epoch %d", last_path, int(ckpt["epoch"]) + 1)
+    return int(ckpt["epoch"]) + 1, int(ckpt["step"]), list(ckpt["history"]), dict(ckpt["best"])
+
+
+def _run_epoch(net: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
+               train_ds: LayoutTargets, cfg: TrainConfig, replica: Replica, epoch: int, step: int,
+               total_steps: int, last_path: Path, progress: bool) -> tuple[dict[str, Any], int]:
+    """One epoch of training steps, run by every replica; returns its record and the step count.
+
+    ``net`` is the module to train (the model, or its DDP wrapper). The loss and its parts
+    are averaged over the replicas every step (one small all-reduce).
+    """
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        tqdm = None
+    t0 = time.perf_counter()
+    device = replica.device
+    net.train()
+    if cfg.optim.freeze_encoder_bn:
+        _freeze_encoder_bn(net)
+    train_ds.set_epoch(epoch)
+    replica.seed_epoch(cfg.seed, epoch)
+    loader = _loader(train_ds, cfg, epoch, replica)
+    sums: dict[str, float] = {}
+    n_batches, skipped, data_time, t_last = 0, 0, 0.0, time.perf_counter()
+    bar = tqdm(loader, desc=f"{cfg.stage} {epoch + 1}/{cfg.optim.epochs}", leave=False,
+               disable=not progress) if tqdm else loader
+    for batch in bar:
+        data_time += time.perf_counter() - t_last
+        skipped += int(batch.pop("skipped").sum())
+        batch = _to_device(batch, device, cfg.channels_last)
+        for group in optimizer.param_groups:
+            group["lr"] = _lr_at(cfg.optim, step, total_steps) * group.get("lr_mult", 1.0)
+        with autocast_context(device, cfg.precision):
+            pred = net(batch["image"])
+        loss, parts = _loss(cfg, pred, batch)
+        # the global batch's loss and parts (the same on every replica, so all stop alike)
+        values = torch.stack([loss, *parts.values()]).detach().float()
+        seen, weight = replica.global_mean(values, len(batch["image"]))
+        if not torch.isfinite(seen[0]):
+            raise TrainingDiverged(
+                f"non-finite loss ({float(seen[0])}) at epoch {epoch + 1}, step {step} "
+                f"(parts: { {k: float(v) for k, v in zip(parts, seen[1:], strict=True)} }); "
+                f"the last good checkpoint is {last_path if last_path.exists() else 'none yet'}; "
+                "try a lower optim.lr or fp32 precision")
+        optimizer.zero_grad(set_to_none=True)
+        scaler.scale(loss * weight if weight != 1.0 else loss).backward()
+        if cfg.optim.grad_clip:
+            scaler.unscale_(optimizer)
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.optim.grad_clip)
+        scaler.step(optimizer)
+        scaler.update()
+        step += 1
+        n_batches += 1
+        for k, v in zip(("loss", *parts), seen.tolist(), strict=True):
+            sums[k] = sums.get(k, 0.0) + v
+        if tqdm and progress:
+            bar.set_postfix(loss=f"{sums['loss'] / n_batches:.4f}")
+        t_last = time.perf_counter()
+    train_time = time.perf_counter() - t0
+    record: dict[str, Any] = {"epoch": epoch + 1, "step": step, "lr": optimizer.param_groups[0]["lr"]}
+    record.update({f"train/{k}": v / max(1, n_batches) for k, v in sums.items()})
+    record["train/skipped_samples"] = int(replica.sum(torch.tensor(skipped + len(train_ds.failures))))
+    record["time/train_s"] = train_time
+    record["time/data_wait_s"] = data_time
+    return record, step
+
+
 def train(
     cfg: TrainConfig,
     out_dir: str | Path,
@@ -484,6 +626,9 @@ def train(
 ) -> TrainResult:
     """Train one stage; see the module docstring. Returns where the checkpoints are.
 
+    ``cfg.replicas > 1`` trains data-parallel (:mod:`u2rle.distributed`): this process is
+    rank 0 (it validates, writes and calls ``report``), the others are spawned.
+
     ``keep_last=False`` deletes ``last.pt`` once the run has finished (sweeps keep only
     ``best.pt``; a run killed before the end still has its ``last.pt`` to resume from).
     ``selector``: an object with ``objective`` (:class:`u2rle.objectives.Objective`),
@@ -494,22 +639,22 @@ def train(
     Raises:
         TrainingDiverged: the loss became non-finite (``last.pt``/``best.pt`` untouched).
     """
-    from u2rle.inference import evaluate_model  # late import: inference imports this module
+    return launch(_train_replica, cfg.replicas, cfg.device, (cfg, Path(out_dir), resume, keep_last),
+                  main_only={"report": report, "progress": progress, "selector": selector})
 
-    out = Path(out_dir)
+
+def _train_replica(replica: Replica, cfg: TrainConfig, out: Path, resume: bool, keep_last: bool,
+                   report: Callable[[dict[str, Any], Path], None] | None = None, progress: bool = False,
+                   selector: Any | None = None) -> TrainResult | None:
+    """:func:`train` on one replica (rank 0 returns the result, the others ``None``)."""
+    from u2rle.inference import evaluate_model  # late import: inference imports this module
+    from u2rle.selection import resolve_selection
+
     out.mkdir(parents=True, exist_ok=True)
     last_path, best_path, metrics_path = out / "last.pt", out / "best.pt", out / "metrics.json"
-    device = resolve_device(cfg.device)
+    device = replica.device
     seed_everything(cfg.seed)
-
-    train_samples = _limit(open_spec(cfg.data, split="train"), cfg.max_train_samples)
-    # an explicit val_data spec is opened as written; otherwise the data spec's val split
-    val_samples = _limit(open_spec(cfg.val_data) if cfg.val_data else open_spec(cfg.data, split="val"),
-                         cfg.max_val_samples)
-    if len(train_samples) == 0:
-        raise ValueError(f"training data {cfg.data!r} has no samples")
-    log.info("stage %s: %d train / %d val samples at %dx%d on %s", cfg.stage, len(train_samples),
-             len(val_samples), cfg.width // 2, cfg.width, device)
+    train_samples, val_samples = _open_data(cfg, device)
 
     model = build_model(cfg.model)
     if cfg.backbone_weights:
@@ -519,7 +664,7 @@ def train(
     model.to(device)
     if cfg.channels_last:
         model.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
+    optimizer = torch.optim.Adam(_param_groups(model, cfg.optim), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
                                  weight_decay=cfg.optim.weight_decay)
     scaler = torch.amp.GradScaler("cuda", enabled=cfg.precision == "fp16" and device.type == "cuda")
 
@@ -527,83 +672,36 @@ def train(
         objective, select_name = selector.objective, f"merged/{selector.objective.name}"
     else:
         objective, select_name = get_objective(cfg.select_metric, "select_metric"), cfg.select_metric
+    # an objective undefined on validation is refused here, before training, or replaced by
+    # the configured select_fallback (recorded in metrics.json), never silently the last epoch
+    fallback = resolve_selection(objective, val_samples, cfg.width, cfg.select_fallback,
+                                 f"validation data {cfg.val_data or cfg.data!r}")
+    if fallback is not None:
+        log.warning("%s; selecting best.pt on select_fallback %s", fallback["fallback_reason"], fallback["metric"])
+        selector = None
+        objective, select_name = get_objective(fallback["metric"], "select_fallback"), fallback["metric"]
     selection = {"metric": select_name, "higher_is_better": objective.higher_is_better, "split": "val",
-                 **(selector.describe() if selector is not None else {})}
+                 **(selector.describe() if selector is not None else {}), **(fallback or {})}
     history: list[dict[str, Any]] = []
     best: dict[str, Any] = {"epoch": -1, "score": objective.worst(), "metric": select_name}
     start_epoch, step = 0, 0
     if resume and last_path.is_file():
-        ckpt = load_checkpoint(last_path)
-        saved, mine = dict(ckpt["config"]), cfg.identity()
-        # a resumed run may be extended to more epochs; everything else must match
-        saved["optim"] = {**saved.get("optim", {}), "epochs": cfg.optim.epochs}
-        diff = sorted(k for k in mine
-                      if json.dumps(saved.get(k), sort_keys=True) != json.dumps(mine[k], sort_keys=True))
-        if diff:
-            raise ValueError(f"{last_path}: cannot resume, the config differs in {diff}")
-        model.load_state_dict(ckpt["state_dict"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        _set_rng_state(ckpt["rng"])
-        start_epoch, step = int(ckpt["epoch"]) + 1, int(ckpt["step"])
-        history, best = list(ckpt["history"]), dict(ckpt["best"])
-        log.info("resumed from %s at epoch %d", last_path, start_epoch)
+        start_epoch, step, history, best = _resume(last_path, cfg, model, optimizer)
     elif resume:
         log.info("--resume: no %s yet, starting fresh", last_path)
-    save_config(cfg, out / "config.yaml")
+    if replica.is_main:
+        save_config(cfg, out / "config.yaml")
+    net = replica.wrap(model)  # model itself, or DDP over it (save / validate through model)
 
     train_ds = LayoutTargets(train_samples, cfg.width, cfg.augment.build(cfg.stage), seed=cfg.seed)
-    steps_per_epoch = math.ceil(len(train_ds) / cfg.optim.batch_size)
+    steps_per_epoch = math.ceil(len(train_ds) / cfg.optim.batch_size)  # the same with replicas
     total_steps = steps_per_epoch * cfg.optim.epochs
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover - tqdm is a dependency
-        tqdm = None
 
     for epoch in range(start_epoch, cfg.optim.epochs):
-        t0 = time.perf_counter()
-        model.train()
-        train_ds.set_epoch(epoch)
-        loader = _loader(train_ds, cfg, shuffle=True, epoch=epoch, device=device)
-        sums: dict[str, float] = {}
-        n_batches, skipped, data_time, t_last = 0, 0, 0.0, time.perf_counter()
-        bar = tqdm(loader, desc=f"{cfg.stage} {epoch + 1}/{cfg.optim.epochs}", leave=False,
-                   disable=not progress) if tqdm else loader
-        for batch in bar:
-            data_time += time.perf_counter() - t_last
-            skipped += int(batch.pop("skipped").sum())
-            batch = _to_device(batch, device, cfg.channels_last)
-            for group in optimizer.param_groups:
-                group["lr"] = _lr_at(cfg.optim, step, total_steps)
-            with autocast_context(device, cfg.precision):
-                pred = model(batch["image"])
-            loss, parts = _loss(cfg, pred, batch)
-            if not torch.isfinite(loss):
-                raise TrainingDiverged(
-                    f"non-finite loss ({loss.item()}) at epoch {epoch + 1}, step {step} "
-                    f"(parts: { {k: float(v) for k, v in parts.items()} }); "
-                    f"the last good checkpoint is {last_path if last_path.exists() else 'none yet'}; "
-                    "try a lower optim.lr or fp32 precision")
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            if cfg.optim.grad_clip:
-                scaler.unscale_(optimizer)
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
-            scaler.step(optimizer)
-            scaler.update()
-            step += 1
-            n_batches += 1
-            sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
-            for k, v in parts.items():
-                sums[k] = sums.get(k, 0.0) + float(v.detach())
-            if tqdm and progress:
-                bar.set_postfix(loss=f"{sums['loss'] / n_batches:.4f}")
-            t_last = time.perf_counter()
-        train_time = time.perf_counter() - t0
-        record: dict[str, Any] = {"epoch": epoch + 1, "step": step, "lr": optimizer.param_groups[0]["lr"]}
-        record.update({f"train/{k}": v / max(1, n_batches) for k, v in sums.items()})
-        record["train/skipped_samples"] = skipped + len(train_ds.failures)
-        record["time/train_s"] = train_time
-        record["time/data_wait_s"] = data_time
+        record, step = _run_epoch(net, optimizer, scaler, train_ds, cfg, replica, epoch, step, total_steps,
+                                  last_path, progress)
+        if not replica.is_main:  # rank 0 validates, selects and writes
+            continue
 
         t1 = time.perf_counter()
         score = math.nan
@@ -620,7 +718,7 @@ def train(
                 record.update({f"val_merged/{k}": float(v) for k, v in picked.items() if k != "score"})
                 score = float(picked["score"])
             else:
-                score = float(record.get(f"val/{cfg.select_metric}", math.nan))
+                score = float(record.get(f"val/{select_name}", math.nan))
         record["select/score"] = score
         record["time/val_s"] = time.perf_counter() - t1
         # no validation split: the last epoch is kept (best.pt = last.pt), never a proxy
@@ -642,6 +740,8 @@ def train(
         if report is not None:
             report(record, best_path if improved else last_path)
 
+    if not replica.is_main:
+        return None
     if not best_path.exists():  # no epoch ran here (resumed a finished run) or all scores NaN
         if last_path.exists():
             ckpt = load_checkpoint(last_path)

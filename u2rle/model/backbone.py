@@ -64,9 +64,11 @@ class WrapConv2d(nn.Conv2d):
         stride: int | tuple[int, int] = 1,
         padding: int | tuple[int, int] = 0,
         bias: bool = True,
+        groups: int = 1,
     ) -> None:
         ph, pw = (padding, padding) if isinstance(padding, int) else padding
-        super().__init__(in_channels, out_channels, kernel_size, stride=stride, padding=(ph, 0), bias=bias)
+        super().__init__(in_channels, out_channels, kernel_size, stride=stride, padding=(ph, 0), bias=bias,
+                         groups=groups)
         self.width_pad = pw
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -194,13 +196,16 @@ class ResNet(nn.Module):
 
 
 def load_backbone_weights(model_or_backbone: nn.Module, path: str | Path) -> nn.Module:
-    """Load a local torchvision ImageNet ResNet state_dict into the encoder, in place.
+    """Load a local ImageNet state_dict into the encoder, in place.
 
     Args:
-        model_or_backbone: a :class:`ResNet`, or any module holding one as ``.encoder``
-            (the full U2RLE network).
-        path: file written by ``torch.save(torchvision_resnet.state_dict(), path)``.
-            ``fc.*`` keys are ignored. Nothing is downloaded.
+        model_or_backbone: a :class:`ResNet` or
+            :class:`~u2rle.model.efficientnet.EfficientNetLite`, or any module holding one
+            as ``.encoder`` (the full U2RLE network).
+        path: for a ResNet, a file written by ``torch.save(torchvision_resnet.state_dict(), path)``
+            (``fc.*`` keys are ignored); for EfficientNet-Lite, a state dict in the
+            EfficientNet-PyTorch layout (:func:`~u2rle.model.efficientnet.load_lite_weights`).
+            Nothing is downloaded.
 
     Returns:
         The encoder that was loaded.
@@ -210,13 +215,19 @@ def load_backbone_weights(model_or_backbone: nn.Module, path: str | Path) -> nn.
         ValueError: the file is unreadable or not a state_dict, or its keys / shapes do
             not match the encoder (the message names the file and the keys).
     """
-    encoder = model_or_backbone if isinstance(model_or_backbone, ResNet) else None
+    from u2rle.model.efficientnet import EfficientNetLite, load_lite_weights  # it imports this module
+
+    encoders = (ResNet, EfficientNetLite)
+    encoder = model_or_backbone if isinstance(model_or_backbone, encoders) else None
     if encoder is None:
         encoder = getattr(model_or_backbone, "encoder", None)
-        if not isinstance(encoder, ResNet):
+        if not isinstance(encoder, encoders):
             raise TypeError(
-                f"expected a ResNet or a module with a ResNet .encoder, got {type(model_or_backbone)}"
+                f"expected an encoder (ResNet, EfficientNetLite) or a module with one as .encoder, "
+                f"got {type(model_or_backbone)}"
             )
+    if isinstance(encoder, EfficientNetLite):
+        return load_lite_weights(encoder, path)
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"backbone weights file not found: {path}")

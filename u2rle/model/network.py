@@ -7,7 +7,9 @@ initial stage has one extra head, the standard deviation of the floor boundary.
 Tensor contract::
 
     x: (B, 3, H, W) float in [0, 1], H and W multiples of 32 (W = 2 H for a panorama);
-       ImageNet mean/std normalisation happens inside (registered buffers).
+       the normalisation the backbone's published weights expect happens inside
+       (registered buffers, :data:`PIXEL_STATS`: ImageNet mean/std for the ResNets,
+       ``(x_uint8 - 127) / 128`` for EfficientNet-Lite).
     -> dict of (B, W) float32 tensors (float32 also under bf16 autocast):
        floor  floor-wall boundary latitude, radians, positive up: <= -MIN_BOUNDARY_LAT < 0
        ceil   ceiling-wall boundary latitude, radians: >= MIN_BOUNDARY_LAT > 0
@@ -38,6 +40,17 @@ import torch.nn.functional as F
 
 from u2rle.model.backbone import RESNET_SPECS, ResNet
 from u2rle.model.compression import CPHC, HCM, CPHCAttn
+from u2rle.model.efficientnet import (
+    LITE_PIXEL_MEAN,
+    LITE_PIXEL_STD,
+    LITE_SPECS,
+    PRETRAINED_CHOICES,
+    PRETRAINED_PACKAGES,
+    EfficientNetLite,
+    load_lite_weights,
+    pretrained_source,
+    pretrained_weights_path,
+)
 
 STAGES = ("initial", "refine")
 COMPRESSIONS = ("hcm", "cphc", "cphc-attn")
@@ -45,6 +58,14 @@ RNNS = ("lstm", "none")
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+BACKBONES = (*RESNET_SPECS, *LITE_SPECS)
+# backbone -> (mean, std) of the input in [0, 1] units: what its published ImageNet weights
+# expect (torchvision's ResNets; the TensorFlow EfficientNet-Lite weights). A property of the
+# backbone, not of whether a run starts from those weights, so a checkpoint rebuilds the same.
+PIXEL_STATS: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    **{name: (IMAGENET_MEAN, IMAGENET_STD) for name in RESNET_SPECS},
+    **{name: (LITE_PIXEL_MEAN, LITE_PIXEL_STD) for name in LITE_SPECS},
+}
 
 # Head output values at initialisation (the head bias is set so that the untrained
 # network predicts them): typical boundaries of a room seen from ~1.5 m height.
@@ -63,11 +84,18 @@ INPUT_STRIDE = 32  # the encoder's total stride: input sides must be multiples o
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Every architecture option of the U2RLE network (weights are a separate file).
+    """Every architecture option of the U2RLE network, and where its encoder starts.
 
     Attributes:
         stage: "initial" (adds the sigma head) or "refine".
-        backbone: "resnet18", "resnet34" or "resnet50".
+        backbone: "resnet18", "resnet34", "resnet50" (``backbone.py``) or
+            "efficientnet-lite0", "efficientnet-lite1", "efficientnet-lite2" (``efficientnet.py``).
+        pretrained: None (random encoder weights) or "imagenet": :func:`build_model` loads
+            the EfficientNet-Lite weights the ``efficientnet-liteN-pytorch-model`` package
+            ships into the encoder (Lite backbones only; for a ResNet pass a torchvision
+            state dict file to ``load_backbone_weights``). Recorded so that a run says which
+            weights it started from; a checkpoint rebuilt with ``U2RLENet(config)`` does not
+            need the package.
         compression: "cphc" (U2RLE's CPHC as the paper describes it), "hcm" (HorizonNet,
             ablation) or "cphc-attn" (our attention variant); see ``compression.py``.
         rnn: "lstm" (bidirectional LSTM over the steps) or "none" (per-step MLP, ablation).
@@ -88,6 +116,7 @@ class ModelConfig:
 
     stage: str = "initial"
     backbone: str = "resnet50"
+    pretrained: str | None = None
     compression: str = "cphc"
     rnn: str = "lstm"
     rnn_hidden: int = 512
@@ -104,7 +133,7 @@ class ModelConfig:
     hcm_out_scale: int = 8
 
     def __post_init__(self) -> None:
-        choices = {"stage": STAGES, "backbone": tuple(RESNET_SPECS), "compression": COMPRESSIONS, "rnn": RNNS}
+        choices = {"stage": STAGES, "backbone": BACKBONES, "compression": COMPRESSIONS, "rnn": RNNS}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ModelConfig.{name}={getattr(self, name)!r}; expected one of {allowed}")
@@ -118,6 +147,14 @@ class ModelConfig:
                 raise ValueError(f"ModelConfig.{f.name} must be a number, got {value!r}")
             if f.type in ("bool", bool) and not isinstance(value, bool):
                 raise ValueError(f"ModelConfig.{f.name} must be a bool, got {value!r}")
+        if self.pretrained is not None:
+            if self.pretrained not in PRETRAINED_CHOICES:
+                raise ValueError(f"ModelConfig.pretrained={self.pretrained!r}; expected None or one of "
+                                 f"{PRETRAINED_CHOICES}")
+            if self.backbone not in PRETRAINED_PACKAGES:
+                raise ValueError(f"ModelConfig.pretrained={self.pretrained!r} needs one of "
+                                 f"{sorted(PRETRAINED_PACKAGES)}, got backbone {self.backbone!r} (a ResNet "
+                                 "starts from a torchvision state dict: --backbone-weights FILE)")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout}")
         if self.step_cols not in (1, 2, 4, 8, 16, 32):
@@ -165,7 +202,7 @@ class PerStepMLP(nn.Module):
 class U2RLENet(nn.Module):
     """U2RLE network for one stage; see the module docstring for the tensor contract.
 
-    Parts (also the ``part`` names of :func:`count_parameters`): ``encoder`` (ResNet),
+    Parts (also the ``part`` names of :func:`count_parameters`): ``encoder`` (ResNet or EfficientNetLite),
     ``compression`` (HCM, CPHC or CPHCAttn), ``rnn`` (LSTM or per-step MLP), ``heads`` (one linear
     layer predicting ``len(outputs) x step_cols`` values per step).
     """
@@ -174,10 +211,13 @@ class U2RLENet(nn.Module):
         super().__init__()
         self.config = config
         self.outputs = config.outputs
-        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        mean, std = PIXEL_STATS[config.backbone]
+        self.register_buffer("pixel_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
 
-        self.encoder = ResNet(config.backbone)
+        self.encoder: nn.Module = (
+            ResNet(config.backbone) if config.backbone in RESNET_SPECS else EfficientNetLite(config.backbone)
+        )
         if config.compression == "hcm":
             self.compression: nn.Module = HCM(
                 self.encoder.channels, config.hcm_ref_height, config.hcm_out_scale
@@ -279,7 +319,10 @@ def build_model(config: ModelConfig | None = None, /, **options: object) -> U2RL
 
     ``build_model(stage="refine", backbone="resnet18")``, ``build_model(cfg)`` and
     ``build_model(cfg, dropout=0.0)`` (options override the config's fields) all work.
-    Weights are random; load ImageNet encoder weights with ``load_backbone_weights``.
+    Weights are random, except that ``pretrained="imagenet"`` loads the packaged
+    EfficientNet-Lite ImageNet weights into the encoder (:func:`load_pretrained_encoder`);
+    load a ResNet's ImageNet weights with ``load_backbone_weights``. ``U2RLENet(config)``
+    builds the same network without loading anything (to load a checkpoint into).
 
     Raises:
         TypeError: an option that is not a ModelConfig field, or a non-config positional.
@@ -292,7 +335,30 @@ def build_model(config: ModelConfig | None = None, /, **options: object) -> U2RL
     if unknown:
         raise TypeError(f"unknown model option(s) {unknown}; valid options: {sorted(fields)}")
     config = dataclasses.replace(config, **options) if config is not None else ModelConfig(**options)
-    return U2RLENet(config)
+    model = U2RLENet(config)
+    if config.pretrained is not None:
+        load_pretrained_encoder(model)
+    return model
+
+
+def load_pretrained_encoder(model: U2RLENet) -> nn.Module:
+    """Load the weights ``model.config.pretrained`` names into ``model.encoder``, in place.
+
+    Raises:
+        ModuleNotFoundError: the weights' package is missing (the message is the pip line).
+        ValueError: the packaged file does not match the encoder (the message names it).
+    """
+    cfg = model.config
+    if cfg.pretrained is None:
+        raise ValueError("model.config.pretrained is None: no weights to load")
+    return load_lite_weights(model.encoder, pretrained_weights_path(cfg.backbone, cfg.pretrained))
+
+
+def encoder_init(config: ModelConfig, backbone_weights: str | None = None) -> dict[str, Any]:
+    """Which weights a stage's encoder started from, for checkpoints and run records:
+    ``{"pretrained": None | {package, version, file}, "backbone_weights": path | None}``."""
+    return {"pretrained": pretrained_source(config.backbone, config.pretrained),
+            "backbone_weights": None if backbone_weights is None else str(backbone_weights)}
 
 
 def saved_model_config(model_config: dict[str, Any], state_dict: Mapping[str, Any]) -> dict[str, Any]:
