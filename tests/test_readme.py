@@ -161,6 +161,7 @@ def _script(steps: list[tuple[str, str]], logs: Path) -> str:
 
 
 @pytest.mark.slow
+@pytest.mark.long  # minutes: a whole sweep, a tracking server, predict and a served model, as pasted
 def test_readme_commands_work_in_a_fresh_shell(tmp_path, zind_root):
     venv = Path(sys.prefix)
     if venv == Path(sys.base_prefix) or not (venv / "bin" / "activate").is_file():

@@ -121,6 +121,7 @@ def test_two_replicas_follow_one_worker_and_resume(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long  # minutes: two Ray sweeps
 def test_a_two_replica_trial_in_a_ray_sweep_logs_like_a_one_replica_trial(tmp_path):
     import yaml
     from mlflow.tracking import MlflowClient
