@@ -54,8 +54,8 @@ TEXTURE_JPEG_QUALITY = 92
 PARTS = ("floor", "ceiling", "walls")
 
 
-def check_formats(formats: str | Iterable[str] | None) -> tuple[str, ...]:
-    """``"geojson,glb"`` or ``["glb"]`` -> a tuple of known formats (order kept, no repeats).
+def check_formats(formats: str | Iterable[str] | None, known: Iterable[str] = EXPORT_FORMATS) -> tuple[str, ...]:
+    """``"geojson,glb"`` or ``["glb"]`` -> a tuple of ``known`` formats (order kept, no repeats).
 
     Raises ``ValueError`` naming an unknown format and the known ones.
     """
@@ -67,8 +67,8 @@ def check_formats(formats: str | Iterable[str] | None) -> tuple[str, ...]:
         f = str(item).strip().lower()
         if not f:
             continue
-        if f not in EXPORT_FORMATS:
-            raise ValueError(f"unknown export format {item!r}; known formats: {', '.join(EXPORT_FORMATS)}")
+        if f not in known:
+            raise ValueError(f"unknown export format {item!r}; known formats: {', '.join(known)}")
         if f not in out:
             out.append(f)
     return tuple(out)

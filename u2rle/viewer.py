@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from u2rle import geometry
+from u2rle import export, geometry
 from u2rle.export import EXPORT_FORMATS, MAX_TEXTURE_WIDTH, room_scene
 from u2rle.floorplan import FloorPlan
 
@@ -86,19 +86,7 @@ def check_formats(formats: str | Iterable[str] | None) -> tuple[str, ...]:
 
     Raises ``ValueError`` naming an unknown format and the known ones.
     """
-    if formats is None:
-        return ()
-    items = formats.split(",") if isinstance(formats, str) else list(formats)
-    out: list[str] = []
-    for item in items:
-        f = str(item).strip().lower()
-        if not f:
-            continue
-        if f not in PREDICT_FORMATS:
-            raise ValueError(f"unknown export format {item!r}; known formats: {', '.join(PREDICT_FORMATS)}")
-        if f not in out:
-            out.append(f)
-    return tuple(out)
+    return export.check_formats(formats, PREDICT_FORMATS)
 
 
 def file_formats(formats: Sequence[str]) -> tuple[str, ...]:

@@ -238,7 +238,13 @@ def load_backbone_weights(model_or_backbone: nn.Module, path: str | Path) -> nn.
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"{path} does not hold a state_dict (a mapping of names to tensors)")
 
-    state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+    check_and_load(encoder, {k: v for k, v in state.items() if not k.startswith("fc.")}, path)
+    return encoder
+
+
+def check_and_load(encoder: nn.Module, state: Mapping[str, torch.Tensor], path: Path | str) -> None:
+    """Load ``state`` into ``encoder`` strictly, or raise ValueError naming ``path`` and the
+    missing / unexpected / mis-shaped keys."""
     own = encoder.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
@@ -248,11 +254,10 @@ def load_backbone_weights(model_or_backbone: nn.Module, path: str | Path) -> nn.
         if state[k].shape != own[k].shape
     )
     if missing or unexpected or mismatched:
-        lines = [f"backbone weights in {path} do not match {encoder.name}:"]
+        lines = [f"backbone weights in {path} do not match {getattr(encoder, 'name', type(encoder).__name__)}:"]
         for title, keys in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", mismatched)):
             if keys:
                 shown = ", ".join(keys[:10]) + (f", ... ({len(keys)} in all)" if len(keys) > 10 else "")
                 lines.append(f"  {title} keys: {shown}")
         raise ValueError("\n".join(lines))
     encoder.load_state_dict(state, strict=True)
-    return encoder

@@ -52,7 +52,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from u2rle.model.backbone import wrap_pad_width
+from u2rle.model.backbone import check_and_load, wrap_pad_width
 
 # The input scaling of the EfficientNet-Lite weights: (uint8 - 127) / 128, in [0, 1] units.
 LITE_PIXEL_MEAN = (127.0 / 255.0,) * 3
@@ -254,27 +254,6 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"{path} does not hold a state_dict (a mapping of names to tensors)")
     return dict(state)
-
-
-def check_and_load(encoder: nn.Module, state: Mapping[str, torch.Tensor], path: Path | str) -> None:
-    """Load ``state`` into ``encoder`` strictly, or raise ValueError naming ``path`` and the
-    missing / unexpected / mis-shaped keys."""
-    own = encoder.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    mismatched = sorted(
-        f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-        for k in set(own) & set(state)
-        if state[k].shape != own[k].shape
-    )
-    if missing or unexpected or mismatched:
-        lines = [f"backbone weights in {path} do not match {getattr(encoder, 'name', type(encoder).__name__)}:"]
-        for title, keys in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", mismatched)):
-            if keys:
-                shown = ", ".join(keys[:10]) + (f", ... ({len(keys)} in all)" if len(keys) > 10 else "")
-                lines.append(f"  {title} keys: {shown}")
-        raise ValueError("\n".join(lines))
-    encoder.load_state_dict(state, strict=True)
 
 
 def load_lite_weights(encoder: EfficientNetLite, path: str | Path) -> EfficientNetLite:
