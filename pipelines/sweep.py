@@ -313,6 +313,21 @@ class _StopSignals:
     def note_sigint(self) -> None:
         self.signum = self.signum or signal.SIGINT
 
+    @staticmethod
+    def tune_saw_sigint(before: Any) -> bool:
+        """After ``fit``: whether Ray Tune's SIGINT handler caught a Ctrl-C (it ends ``fit``
+        normally, with its trials ended, so nothing else tells). Tune installs its handler for
+        ``fit`` and puts ``before`` back only when the signal arrives; a handler still installed
+        means none came, and is replaced by ``before`` so that a later Ctrl-C is not lost."""
+        if threading.current_thread() is not threading.main_thread() or \
+                os.environ.get("TUNE_DISABLE_SIGINT_HANDLER", "0") not in ("", "0"):
+            return False  # no handler of Tune's: a Ctrl-C raised KeyboardInterrupt as usual
+        now = signal.getsignal(signal.SIGINT)
+        if now is before:
+            return True
+        signal.signal(signal.SIGINT, before)
+        return False
+
     def stop(self, reason: str) -> None:
         """Stop the sweep from inside (the tracker's outage deadline)."""
         self.reason = self.reason or reason
@@ -903,8 +918,11 @@ def run_sweep(
         registering = register_model and not trial_fn
         if registering:  # the driver waits while the trials run: do the registration's imports meanwhile
             _prewarm_registration_in_background()
+        sigint_before = signal.getsignal(signal.SIGINT)
         with _tune_output(verbose):
             grid = tuner.fit()
+        if stop.tune_saw_sigint(sigint_before):
+            stop.note_sigint()
         if stop.signum is not None or stop.reason is not None or _stopped_trials(grid):
             stop.note_sigint()
             raise KeyboardInterrupt
