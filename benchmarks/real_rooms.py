@@ -89,7 +89,10 @@ def _stage_cfg(stage: str, data: str, args: argparse.Namespace, epochs: int, lr:
     optim = {"epochs": epochs, "batch_size": batch, "lr": lr, "schedule": schedule}
     if finetune:  # only the fine-tune's encoder keeps its own rate / statistics
         optim.update(encoder_lr_mult=args.ft_encoder_lr_mult, freeze_encoder_bn=args.ft_freeze_bn)
-    return from_dict(TrainConfig, {
+    extra: dict[str, Any] = {}
+    if stage == "refine" and args.refine_floor_weight:
+        extra["loss"] = {"floor_weight": args.refine_floor_weight}
+    return from_dict(TrainConfig, {**extra,
         "stage": stage, "data": data, "width": args.width,
         "model": {"backbone": args.backbone, "pretrained": args.pretrained, "compression": "cphc",
                   "rnn_hidden": 128, "rnn_layers": 1},
@@ -134,6 +137,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0,
                     help="seed of the synthetic rooms and of training (weights, sample order, augmentation); "
                          "a replicate of a recipe differs only in it")
+    ap.add_argument("--refine-init", choices=["initial"], default=None,
+                    help="warm-start each pre-training arm's refinement stage from its initial stage (the initial "
+                         "stage's last.pt when the refinement stage first starts), as the far-wall recipe does")
+    ap.add_argument("--refine-far-frac", type=float, default=None, metavar="F",
+                    help="the refinement stage's synthetic rooms: a share F of far-profile rooms (far_frac=F)")
+    ap.add_argument("--refine-floor-weight", default=None, metavar="W",
+                    help="the refinement stage's loss.floor_weight (e.g. metric: the floor term in metres)")
     ap.add_argument("--ratio", type=float, default=0.8, help="appearance_ratio of the real arm")
     ap.add_argument("--arms", default="procedural,real,finetune",
                     help="comma-separated: procedural, real, anneal, mix, hires, finetune")
@@ -187,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
         "zind": zind, "train_rooms": train_rooms, "test_rooms": test_rooms,
         "test_panos": len(open_spec(zind, split="test")), "train_panos": len(open_spec(zind, split="train")),
         "policy": POLICY.to_dict(), "width": args.width, "n": args.n, "backbone": args.backbone,
-        "pretrained": args.pretrained, "seed": args.seed,
+        "pretrained": args.pretrained, "seed": args.seed, "refine_init": args.refine_init,
+        "refine_far_frac": args.refine_far_frac, "refine_floor_weight": args.refine_floor_weight,
     }
     base = (f"synthetic:n={args.n},seed={args.seed},val_size={args.val_size},test_size={args.val_size},"
             "clutter=home,camera=real")
@@ -215,7 +226,11 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             ck = {}
             for stage in ("initial", "refine"):
-                cfg = _stage_cfg(stage, specs[arm], args, k, args.lr, args.batch)
+                data = specs[arm]
+                if stage == "refine" and args.refine_far_frac is not None:
+                    data = data.replace(f"seed={args.seed},", f"seed={args.seed},far_frac={args.refine_far_frac},", 1)
+                init = str(ck["initial"]) if stage == "refine" and args.refine_init == "initial" else None
+                cfg = _stage_cfg(stage, data, args, k, args.lr, args.batch, init=init)
                 t0 = time.perf_counter()
                 r = train(cfg, out / arm / stage, progress=False, resume=True)
                 ck[stage] = r.last_checkpoint

@@ -125,6 +125,7 @@ def _terminated_in_saved_state(sweep_dir: Path) -> set[str]:
     return out
 
 
+@pytest.mark.long
 def test_resume_after_the_driver_is_killed(tmp_path):
     # five trials, one at a time, each training its own refinement stage
     space = _space(tmp_path, "resumable", {"refine.loss.nu": {"grid": [2.0, 3.0, 4.0, 5.0, 6.0]}},
@@ -304,6 +305,7 @@ def test_summary_json_written(tmp_path):
     assert {r.data.tags["u2rle.role"] for r in runs} == {"sweep", "trial"}
 
 
+@pytest.mark.long
 def test_asha_stopped_trials_end_finished_and_tagged(tmp_path):
     from pipelines.sweep import run_sweep
 

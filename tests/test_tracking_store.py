@@ -102,7 +102,7 @@ print(os.getpid(), client.create_experiment(f"e{os.getpid()}"))
 """
 
 
-@pytest.mark.slow
+@pytest.mark.long
 @pytest.mark.parametrize("template", ["cold", "warm"])
 def test_four_processes_open_one_new_store_at_the_same_moment(tmp_path, template, monkeypatch):
     """Plain MLflow clients started together on a new sqlite store fail (``duplicate column

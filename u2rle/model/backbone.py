@@ -145,6 +145,16 @@ class Bottleneck(nn.Module):
         return self.relu(out + identity)
 
 
+
+def init_conv_bn(module: nn.Module) -> None:
+    """The encoders' random start: He-normal convolutions (fan-out), unit-scale zero-shift batch norms."""
+    for m in module.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        elif isinstance(m, nn.BatchNorm2d):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
+
 class ResNet(nn.Module):
     """ResNet encoder returning the four stage features (see the module docstring)."""
 
@@ -165,7 +175,7 @@ class ResNet(nn.Module):
         self.layer3 = self._make_layer(block, 256, layers[2], stride=2)
         self.layer4 = self._make_layer(block, 512, layers[3], stride=2)
         self.channels: tuple[int, int, int, int] = tuple(c * block.expansion for c in (64, 128, 256, 512))
-        self._init_weights()
+        init_conv_bn(self)
 
     def _make_layer(self, block: type[nn.Module], c: int, n: int, stride: int) -> nn.Sequential:
         downsample = None
@@ -177,14 +187,6 @@ class ResNet(nn.Module):
         self._in_c = c * block.expansion
         blocks += [block(self._in_c, c) for _ in range(1, n)]
         return nn.Sequential(*blocks)
-
-    def _init_weights(self) -> None:
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm2d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))  # (B, 64, H/4, W/4)

@@ -52,7 +52,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from u2rle.model.backbone import check_and_load, wrap_pad_width
+from u2rle.model.backbone import check_and_load, init_conv_bn, wrap_pad_width
 
 # The input scaling of the EfficientNet-Lite weights: (uint8 - 127) / 128, in [0, 1] units.
 LITE_PIXEL_MEAN = (127.0 / 255.0,) * 3
@@ -180,15 +180,7 @@ class EfficientNetLite(nn.Module):
         self._blocks = nn.ModuleList(blocks)
         self.taps: tuple[int, ...] = tuple(last_at[s] for s in TAP_STRIDES)  # the four feature taps
         self.channels: tuple[int, int, int, int] = tuple(blocks[t]._bn2.num_features for t in self.taps)
-        self._init_weights()
-
-    def _init_weights(self) -> None:
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm2d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
+        init_conv_bn(self)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         x = self.act(self._bn0(self._conv_stem(x)))  # (B, 32, H/2, W/2)
