@@ -25,6 +25,9 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from common import zind_sample  # noqa: E402
 
 from u2rle.config import from_dict, load_yaml, to_dict  # noqa: E402
 from u2rle.evaluate import cached_predictions  # noqa: E402
@@ -94,8 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ablation-dir", type=Path, help="a finished `u2rle ablate` sweep folder to reuse")
     ap.add_argument("--storage", type=Path, default=ROOT / "runs" / "results")
-    ap.add_argument("--zind", type=Path, default=Path(os.environ.get("U2RLE_ZIND_SAMPLE",
-                                                                     ROOT.parent / "shared/data/zind_sample")))
+    ap.add_argument("--zind", type=Path, default=zind_sample())
     ap.add_argument("--finetune-epochs", type=int, default=20)
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
     args = ap.parse_args(argv)

@@ -32,12 +32,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import ROOT, emit, median, record
+from common import emit, median, record, zind_sample
 
 
 def _default_panos() -> Path:
-    base = os.environ.get("U2RLE_ZIND_SAMPLE") or str(ROOT.parent / "shared" / "data" / "zind_sample")
-    return Path(base) / "000" / "panos"
+    return zind_sample() / "000" / "panos"
 
 
 def _checkpoints(tmp: Path, width: int) -> dict[str, Path]:

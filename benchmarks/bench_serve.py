@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import ROOT, emit, record  # noqa: E402
+from common import ROOT, emit, record, zind_sample  # noqa: E402
 
 WIDTH = 256
 START_TIMEOUT_S = 240.0
@@ -87,8 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--requests", type=int, default=50, help="per client")
     ap.add_argument("--images", type=int, default=8, help="distinct real panoramas cycled through")
-    ap.add_argument("--zind", type=Path, default=Path(os.environ.get(
-        "U2RLE_ZIND_SAMPLE", ROOT.parent / "shared" / "data" / "zind_sample")))
+    ap.add_argument("--zind", type=Path, default=zind_sample())
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
 

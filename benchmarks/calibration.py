@@ -37,13 +37,16 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from common import zind_sample  # noqa: E402
 
 from u2rle.calibration import calibrate, coverage_curve, merged_floor  # noqa: E402
 from u2rle.evaluate import cached_predictions  # noqa: E402
 from u2rle.predict import load_policy  # noqa: E402
 from u2rle.predictions import PredictionSet  # noqa: E402
 
-ZIND = "/work/shared/data/zind_sample"
+ZIND = str(zind_sample())
 REAL = (f"zind:{ZIND},selection=all,require_flat_ceiling=false,val_fraction=0.15,test_fraction=0.35,"
         "split_seed=2")
 SYNTHETIC = "synthetic:n=240,seed=0"

@@ -18,6 +18,12 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
+def zind_sample() -> Path:
+    """The ZInD sample the benchmarks read: ``$U2RLE_ZIND_SAMPLE`` if set and not empty, else
+    ``shared/data/zind_sample`` beside the repository (the rule of ``tests/conftest.py``)."""
+    return Path(os.environ.get("U2RLE_ZIND_SAMPLE") or ROOT.parent / "shared" / "data" / "zind_sample")
+
+
 def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

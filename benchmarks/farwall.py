@@ -37,9 +37,11 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from common import zind_sample  # noqa: E402
 
 from u2rle.config import load_config, to_dict  # noqa: E402
 from u2rle.data import open_spec  # noqa: E402
@@ -62,7 +64,7 @@ DEFAULT_VAL = f"{TRAIN_DATA},split=val"
 FAR_VAL = f"synthetic:n=40,seed=0,profile=far,val_size=40,split=val,{RENDER}"
 # real appearance: textures from the ZInD sample's training rooms only (appearance_split
 # train; holdout refuses a bank holding any of its test rooms), home clutter, the real camera
-ZIND = os.environ.get("U2RLE_ZIND_SAMPLE", "/work/shared/data/zind_sample")
+ZIND = str(zind_sample())
 REAL = f"clutter=home,camera=real,appearance=zind:{ZIND},appearance_split=train,holdout=zind:{ZIND}"
 # test sets (and the validation split of the same spec, for the threshold search); far_real
 # is the far profile's rooms of the same seed wearing real appearance (same geometry)

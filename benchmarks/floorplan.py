@@ -39,6 +39,9 @@ import shapely
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from common import zind_sample  # noqa: E402
 
 from u2rle import geometry  # noqa: E402
 from u2rle.data.zind import open_zind  # noqa: E402
@@ -217,7 +220,7 @@ def pano_table(rows: list[dict[str, Any]]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--zind", type=Path, default=ROOT.parent / "shared" / "data" / "zind_sample")
+    ap.add_argument("--zind", type=Path, default=zind_sample())
     ap.add_argument("--model", action="append", default=[], metavar="LABEL=CKPT[:SPLIT]",
                     help="an initial-stage checkpoint to score (SPLIT: all (default) or test)")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "floorplan.md")

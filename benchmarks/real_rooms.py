@@ -49,8 +49,10 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import numpy as np  # noqa: E402
+from common import zind_sample  # noqa: E402
 
 from u2rle.config import from_dict, to_dict  # noqa: E402
 from u2rle.data import open_spec  # noqa: E402
@@ -115,8 +117,7 @@ def _score(init: Path, ref: Path, zind: str, cache: Path, width: int) -> dict[st
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--zind", type=Path, default=Path(os.environ.get("U2RLE_ZIND_SAMPLE",
-                                                                     ROOT.parent / "shared/data/zind_sample")))
+    ap.add_argument("--zind", type=Path, default=zind_sample())
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "real_rooms")
     ap.add_argument("--width", type=int, default=512)
     ap.add_argument("--n", type=int, default=400, help="synthetic training rooms per epoch")
@@ -201,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         "refine_far_frac": args.refine_far_frac, "refine_floor_weight": args.refine_floor_weight,
     }
     base = (f"synthetic:n={args.n},seed={args.seed},val_size={args.val_size},test_size={args.val_size},"
-            "clutter=home,camera=real")
+            f"clutter=home,camera=real,cache_dir={out / 'render'}")  # rendered once, read back every epoch
     specs = {
         "procedural": base,
         "real": f"{base},appearance={source},appearance_ratio={args.ratio},appearance_cache={out / 'bank'},"

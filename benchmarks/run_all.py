@@ -25,6 +25,9 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
+sys.path.insert(0, str(HERE))
+
+from common import zind_sample  # noqa: E402
 
 
 def _netns_prefix() -> list[str]:
@@ -65,7 +68,7 @@ def cases(quick: bool, horizonnet: str | None = None, hn_python: str | None = No
         ("efficiency", ["bench_models.py", "efficiency", "--width", "1024", *r], False),
         ("render", ["bench_render.py", "--width", "1024", "--n", "20" if quick else "40"], False),
         ("render_real", ["bench_render.py", "--width", "1024", "--n", "20" if quick else "40", "--appearance",
-                         f"zind:{os.environ.get('U2RLE_ZIND_SAMPLE', ROOT.parent / 'shared/data/zind_sample')}"],
+                         f"zind:{zind_sample()}"],
          False),
         ("merge", ["bench_merge.py", "--repeats", "3" if quick else "5"], False),
         ("sweep_overhead", ["bench_sweep.py", "overhead", "--trials", "4", "--marginal", "12"], True),
@@ -104,8 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     failures = []
     env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0", MLFLOW_DISABLE_TELEMETRY="true",
                TQDM_DISABLE="1")
-    if not env.get("U2RLE_ZIND_SAMPLE") and (ROOT.parent / "shared" / "data" / "zind_sample").is_dir():
-        env["U2RLE_ZIND_SAMPLE"] = str(ROOT.parent / "shared" / "data" / "zind_sample")
+    if zind_sample().is_dir():
+        env["U2RLE_ZIND_SAMPLE"] = str(zind_sample())
     for label, argv_, needs_ray in selected:
         with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
             out_path = Path(tmp.name)
