@@ -230,8 +230,10 @@ def main(argv: list[str] | None = None) -> int:
                 data = specs[arm]
                 if stage == "refine" and args.refine_far_frac is not None:
                     data = data.replace(f"seed={args.seed},", f"seed={args.seed},far_frac={args.refine_far_frac},", 1)
-                init = str(ck["initial"]) if stage == "refine" and args.refine_init == "initial" else None
-                cfg = _stage_cfg(stage, data, args, k, args.lr, args.batch, init=init)
+                cfg = _stage_cfg(stage, data, args, k, args.lr, args.batch)
+                if stage == "refine" and args.refine_init == "initial":  # every tensor the stages share
+                    cfg = from_dict(TrainConfig, {**to_dict(cfg), "init_checkpoint": str(ck["initial"]),
+                                                  "init_scope": "shared"}, "real_rooms refine")
                 t0 = time.perf_counter()
                 r = train(cfg, out / arm / stage, progress=False, resume=True)
                 ck[stage] = r.last_checkpoint

@@ -23,11 +23,12 @@ published epoch. The trainer never writes into the shared entry: it works in a f
 its own, and after each epoch the holder *publishes* the epoch's files, a step that
 succeeds only while it still owns the claim. A holder that lost the claim therefore
 writes nothing to the entry, and it stops training within one heartbeat: the heartbeat
-that finds the claim gone raises :class:`~pipelines.storage.ClaimLost` in the training
-thread (an asynchronous exception, delivered only while the trainer's own code runs,
-never inside a publication or the claim's file locks), and every publication starts
-with :meth:`~pipelines.storage.FileClaim.check` (which renews at once a lease that a
-pause let run out).
+that finds the claim gone sets a flag that the trainer reads at every training step and
+around each validation (``train``'s ``should_stop``; it raises
+:class:`~u2rle.train.TrainingStopped` there, turned into
+:class:`~pipelines.storage.ClaimLost`), and every publication starts with
+:meth:`~pipelines.storage.FileClaim.check` (which renews at once a lease that a pause let
+run out).
 
 - On a folder, publishing renames the epoch's files into ``stages/<key>/`` inside
   :meth:`~pipelines.storage.FileClaim.fenced`: the token is checked and the files are
@@ -59,7 +60,6 @@ pause let run out).
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import fcntl
 import hashlib
 import json
@@ -87,7 +87,7 @@ from pipelines.storage import (
 from u2rle.config import to_dict
 from u2rle.data import parse_data_spec, split_mix
 from u2rle.fileutil import file_digest
-from u2rle.train import TrainConfig, TrainResult, train
+from u2rle.train import TrainConfig, TrainingStopped, TrainResult, train
 
 __all__ = ["StageCache", "StageEntry", "code_fingerprint", "data_fingerprint", "stage_key"]
 
@@ -322,45 +322,6 @@ class _BucketStage:
         self.sent = {}
 
 
-class _StopOnLoss:
-    """Raises :class:`ClaimLost` in the training thread when the claim's heartbeat finds
-    the claim gone (``PyThreadState_SetAsyncExc``): the trainer has no stop hook of its
-    own, and waiting for the epoch's end could waste most of an epoch. Armed only while
-    the trainer's own code runs (disarmed, and any undelivered exception cancelled,
-    around each publication and after the training), so it never lands inside a
-    publication, a claim's file lock or the clean-up."""
-
-    def __init__(self) -> None:
-        self.tid = threading.get_ident()
-        self._lock = threading.Lock()
-        self._armed = False
-        self.fired = False
-
-    def _set(self, exc: type[BaseException] | None) -> None:
-        ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(self.tid),
-                                                   ctypes.py_object(exc) if exc is not None else None)
-
-    def arm(self) -> None:
-        with self._lock:
-            self._armed = True
-
-    def disarm(self) -> None:
-        with self._lock:
-            self._armed = False
-            self._set(None)  # an exception not delivered yet is dropped: the caller checks the claim itself
-
-    def fire(self) -> None:
-        with self._lock:
-            if self._armed:
-                self.fired = True
-                self._set(_TrainingStopped)
-
-
-class _TrainingStopped(ClaimLost):
-    def __init__(self, *args: object) -> None:
-        super().__init__(*(args or ("another node took over this stage's claim: training stopped",)))
-
-
 class StageCache:
     """Train-once storage of stages under ``root`` (see the module docstring)."""
 
@@ -517,21 +478,20 @@ class StageCache:
                      " (resuming)" if resume else "")
 
             def publish_then_report(record: dict[str, Any], checkpoint: Path) -> None:
-                stopper.disarm()
                 claim.check()
                 stage.publish_epoch(work, int(record["epoch"]))
                 if report is not None:
                     report(record, (path if self.remote is None else work) / checkpoint.name)
-                stopper.arm()
 
-            stopper = _StopOnLoss()
-            claim.on_lost = stopper.fire
-            stopper.arm()
+            lost = threading.Event()  # set by the claim's heartbeat; read by the trainer every step
+            claim.on_lost = lost.set
             try:
                 result: TrainResult = train(cfg, work, resume=resume, progress=progress, keep_last=False,
-                                            report=_logging_epochs(work, publish_then_report), selector=selector)
-            finally:
-                stopper.disarm()
+                                            report=_logging_epochs(work, publish_then_report), selector=selector,
+                                            should_stop=lost.is_set)
+            except TrainingStopped as exc:
+                raise ClaimLost(f"stage {cfg.stage} {key}: another node took over this stage's claim: "
+                                f"training stopped ({exc})") from exc
             claim.check()
             _write_done(work, result, cfg)
             stage.finish(work)

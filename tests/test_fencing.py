@@ -45,14 +45,15 @@ DEADLINE_S = 120.0  # every wait below is bounded by this
 def fake_train(epoch_s: dict[int, float], on_epoch_start=None):
     """A trainer with the real one's signature and file protocol; epoch ``e`` lasts
     ``epoch_s.get(e, 0.05)`` seconds, spent in short sleeps (Python code, as training is)."""
-    from u2rle.train import TrainResult
+    from u2rle.train import TrainingStopped, TrainResult
 
     def _atomic(path: Path, data: bytes) -> None:
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         tmp.write_bytes(data)
         os.replace(tmp, path)
 
-    def train(cfg, out_dir, resume=False, report=None, progress=True, keep_last=True, selector=None):
+    def train(cfg, out_dir, resume=False, report=None, progress=True, keep_last=True, selector=None,
+              should_stop=None):
         out = Path(out_dir)
         last, best, metrics = out / "last.pt", out / "best.pt", out / "metrics.json"
         history: list[dict[str, Any]] = []
@@ -63,7 +64,9 @@ def fake_train(epoch_s: dict[int, float], on_epoch_start=None):
             if on_epoch_start is not None:
                 on_epoch_start(epoch)
             t_end = time.monotonic() + epoch_s.get(epoch, 0.05)
-            while time.monotonic() < t_end:
+            while time.monotonic() < t_end:  # a "step" every 20 ms, each asking should_stop as train's do
+                if should_stop is not None and should_stop():
+                    raise TrainingStopped(f"asked to stop in epoch {epoch}")
                 time.sleep(0.02)
             record = {"epoch": epoch, "pid": os.getpid(), "select/score": float(epoch)}
             history.append(record)

@@ -52,6 +52,31 @@ def test_resume_is_bit_for_bit(tmp_path):
     assert [e["epoch"] for e in metrics["epochs"]] == [1, 2]
 
 
+def test_should_stop_ends_training_at_the_step_it_asks_and_writes_nothing_after(tmp_path):
+    """``should_stop`` is read every step (and around validation): asked during epoch 2's
+    second step, the run raises there, and epoch 1's files are what is left, untouched."""
+    from u2rle.train import TrainingStopped
+
+    cfg = tiny_train_config("synthetic:n=6,seed=1,val_size=2", epochs=2, batch_size=2, width=128)
+    calls = []
+
+    def should_stop() -> bool:
+        calls.append(1)
+        # per epoch: 3 steps, then before and after validation -> 5 calls; stop at epoch 2, step 2
+        return len(calls) >= 7
+
+    with pytest.raises(TrainingStopped, match="epoch 2, step 4"):
+        train(cfg, tmp_path, progress=False, should_stop=should_stop)
+    assert len(calls) == 7
+    assert load_checkpoint(tmp_path / "last.pt")["epoch"] == 0  # epoch 1's, not overwritten
+    assert [e["epoch"] for e in json.loads((tmp_path / "metrics.json").read_text())["epochs"]] == [1]
+    # asked right after a validation: that epoch's checkpoint is not written either
+    calls.clear()
+    with pytest.raises(TrainingStopped, match="after validating epoch 1"):
+        train(cfg, tmp_path / "b", progress=False, should_stop=lambda: calls.append(1) or len(calls) >= 5)
+    assert not (tmp_path / "b" / "last.pt").exists()
+
+
 def test_resume_refuses_a_different_config(tmp_path):
     cfg = tiny_train_config("synthetic:n=3,seed=1,val_size=2", width=128)
     train(cfg, tmp_path, progress=False)

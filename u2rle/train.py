@@ -61,6 +61,7 @@ __all__ = [
     "TrainConfig",
     "TrainResult",
     "TrainingDiverged",
+    "TrainingStopped",
     "train",
     "save_checkpoint",
     "load_checkpoint",
@@ -251,6 +252,11 @@ class TrainConfig:
 
 class TrainingDiverged(RuntimeError):
     """The loss became NaN or infinite; the last good checkpoint is left intact."""
+
+
+class TrainingStopped(RuntimeError):
+    """``train``'s ``should_stop`` asked it to stop (at a training step or around validation);
+    nothing was written after it asked."""
 
 
 @dataclass
@@ -550,13 +556,20 @@ def _resume(last_path: Path, cfg: TrainConfig, model: torch.nn.Module, optimizer
     return int(ckpt["epoch"]) + 1, int(ckpt["step"]), list(ckpt["history"]), dict(ckpt["best"])
 
 
+def _stop_if_asked(should_stop: Callable[[], bool] | None, where: str) -> None:
+    if should_stop is not None and should_stop():
+        raise TrainingStopped(f"asked to stop {where}")
+
+
 def _run_epoch(net: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
                train_ds: LayoutTargets, cfg: TrainConfig, replica: Replica, epoch: int, step: int,
-               total_steps: int, last_path: Path, progress: bool) -> tuple[dict[str, Any], int]:
+               total_steps: int, last_path: Path, progress: bool,
+               should_stop: Callable[[], bool] | None = None) -> tuple[dict[str, Any], int]:
     """One epoch of training steps, run by every replica; returns its record and the step count.
 
     ``net`` is the module to train (the model, or its DDP wrapper). The loss and its parts
-    are averaged over the replicas every step (one small all-reduce).
+    are averaged over the replicas every step (one small all-reduce), and with them rank 0's
+    ``should_stop()``: every replica raises :class:`TrainingStopped` at the same step.
     """
     try:
         from tqdm import tqdm
@@ -583,9 +596,14 @@ def _run_epoch(net: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler: t
         with autocast_context(device, cfg.precision):
             pred = net(batch["image"])
         loss, parts = _loss(cfg, pred, batch)
-        # the global batch's loss and parts (the same on every replica, so all stop alike)
-        values = torch.stack([loss, *parts.values()]).detach().float()
+        # the global batch's loss and parts (the same on every replica, so all stop alike),
+        # and the stop request (non-zero on every replica when rank 0's should_stop() said so)
+        stop = float(should_stop is not None and bool(should_stop()))
+        values = torch.cat([torch.stack([loss, *parts.values()]).detach().float(), loss.new_tensor([stop]).float()])
         seen, weight = replica.global_mean(values, len(batch["image"]))
+        if float(seen[-1]) > 0:
+            raise TrainingStopped(f"asked to stop at epoch {epoch + 1}, step {step}")
+        seen = seen[:-1]
         if not torch.isfinite(seen[0]):
             raise TrainingDiverged(
                 f"non-finite loss ({float(seen[0])}) at epoch {epoch + 1}, step {step} "
@@ -623,6 +641,7 @@ def train(
     progress: bool = True,
     keep_last: bool = True,
     selector: Any | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> TrainResult:
     """Train one stage; see the module docstring. Returns where the checkpoints are.
 
@@ -635,17 +654,23 @@ def train(
     ``describe()`` and ``__call__(outputs) -> dict`` (``outputs``: this epoch's
     ``{head: (N, W)}`` validation outputs); its ``"score"`` chooses ``best.pt`` and its
     other entries are recorded as ``val_merged/<name>``.
+    ``should_stop``: called at every training step and before and after each validation
+    (a cheap flag read, e.g. "has this stage's claim been lost"); when it returns true the
+    run raises :class:`TrainingStopped` there, on every replica, writing nothing more.
 
     Raises:
         TrainingDiverged: the loss became non-finite (``last.pt``/``best.pt`` untouched).
+        TrainingStopped: ``should_stop()`` returned true.
     """
     return launch(_train_replica, cfg.replicas, cfg.device, (cfg, Path(out_dir), resume, keep_last),
-                  main_only={"report": report, "progress": progress, "selector": selector})
+                  main_only={"report": report, "progress": progress, "selector": selector,
+                             "should_stop": should_stop})
 
 
 def _train_replica(replica: Replica, cfg: TrainConfig, out: Path, resume: bool, keep_last: bool,
                    report: Callable[[dict[str, Any], Path], None] | None = None, progress: bool = False,
-                   selector: Any | None = None) -> TrainResult | None:
+                   selector: Any | None = None,
+                   should_stop: Callable[[], bool] | None = None) -> TrainResult | None:
     """:func:`train` on one replica (rank 0 returns the result, the others ``None``)."""
     from u2rle.inference import evaluate_model  # late import: inference imports this module
     from u2rle.selection import resolve_selection
@@ -699,9 +724,10 @@ def _train_replica(replica: Replica, cfg: TrainConfig, out: Path, resume: bool, 
 
     for epoch in range(start_epoch, cfg.optim.epochs):
         record, step = _run_epoch(net, optimizer, scaler, train_ds, cfg, replica, epoch, step, total_steps,
-                                  last_path, progress)
+                                  last_path, progress, should_stop)
         if not replica.is_main:  # rank 0 validates, selects and writes
             continue
+        _stop_if_asked(should_stop, f"before validating epoch {epoch + 1}")
 
         t1 = time.perf_counter()
         score = math.nan
@@ -721,6 +747,7 @@ def _train_replica(replica: Replica, cfg: TrainConfig, out: Path, resume: bool, 
                 score = float(record.get(f"val/{select_name}", math.nan))
         record["select/score"] = score
         record["time/val_s"] = time.perf_counter() - t1
+        _stop_if_asked(should_stop, f"after validating epoch {epoch + 1}")
         # no validation split: the last epoch is kept (best.pt = last.pt), never a proxy
         improved = objective.is_better(score, best["score"]) if len(val_samples) else True
         if improved:
