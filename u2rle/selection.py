@@ -13,7 +13,7 @@ refinement epoch as its one comparable metric (the fidelity of multi-fidelity se
 :func:`search_merge_policy` is the one threshold search every caller uses (the trial, the
 selector, ``pipelines.merge_search``): a plain objective goes to
 :func:`u2rle.merge.search_policy`; a constrained one (:mod:`u2rle.objectives`, e.g.
-``far_depth_err_safe``) to :func:`search_safe_policy`, which marks infeasible cells and
+``far_depth_err_safe``) searches its base objective there, then marks infeasible cells and
 falls back to the paper's policy or to merging nothing. :func:`resolve_selection` refuses
 a checkpoint metric that is undefined on the validation data before training starts,
 or names the fallback used.
@@ -49,8 +49,7 @@ from u2rle.objectives import (
 from u2rle.predictions import PredictionSet
 from u2rle.scoring import FAR_DEPTH_M
 
-__all__ = ["MergedSelector", "search_merge_policy", "search_safe_policy", "policy_value", "resolve_selection",
-           "SelectionUndefined"]
+__all__ = ["MergedSelector", "search_merge_policy", "policy_value", "resolve_selection", "SelectionUndefined"]
 
 
 class SelectionUndefined(ValueError):
@@ -69,9 +68,9 @@ def _bin_set(pset: PredictionSet, k: int) -> PredictionSet:
     return dataclasses.replace(pset, valid=pset.valid & (depth_bin_labels(pset.gt_depth_m) == k))
 
 
-def search_safe_policy(
+def search_merge_policy(
     pset: PredictionSet,
-    objective: str = "far_depth_err_safe",
+    objective: str = "depth_err_mean",
     u_grid: Sequence[float] | None = None,
     d_grid: Sequence[float] | None = None,
     mode: str = "u2rle",
@@ -80,27 +79,39 @@ def search_safe_policy(
     fixed_d: float | None = None,
     heads: str = "floor",
 ) -> PolicySearchResult:
-    """Grid search of a constrained objective: the best feasible cell, else a safe fallback.
+    """The merge-threshold search for any ``merge.objective`` (arguments of :func:`u2rle.merge.search_policy`).
 
-    The base objective's table comes from :func:`u2rle.merge.search_policy` (same grids,
-    same fixed thresholds); each near bin's merged error from a
-    :class:`u2rle.merge.PolicyScorer` on that bin's columns. Infeasible cells are NaN in
-    ``table`` (never chosen; blank in the heatmap) and ``info["feasible"]`` holds the
-    mask. Among the cells the fixed thresholds allow, the best feasible one is chosen;
-    when none is, the better feasible one of the paper's 0.2 m / 5 m and merging nothing
-    (``mode="initial"``, always feasible), recorded as ``info["fallback"]``.
+    A plain objective is :func:`u2rle.merge.search_policy`'s search. A constrained one
+    (e.g. ``far_depth_err_safe``) searches its base objective on the same grids and fixed
+    thresholds, then keeps the feasible cells only (:func:`_constrained`): the best
+    feasible cell, else a safe fallback.
 
     Raises:
-        SelectionUndefined: the base objective has no column on ``pset`` (no far wall).
+        SelectionUndefined: a constrained objective's base has no column on ``pset`` (no far wall).
     """
     obj = get_objective(objective, "merge.objective", allowed=policy_objectives())
+    base = search_policy(pset, obj.base if obj.constraint is not None else objective, u_grid, d_grid, mode=mode,
+                         max_depth_m=max_depth_m, fixed_u=fixed_u, fixed_d=fixed_d, heads=heads)
     if obj.constraint is None:
-        raise ValueError(f"{objective} is not a constrained objective: use search_merge_policy")
-    base = search_policy(pset, obj.base, u_grid, d_grid, mode=mode, max_depth_m=max_depth_m, fixed_u=fixed_u,
-                         fixed_d=fixed_d, heads=heads)
+        return base
     if base.info.get("n_columns", 0) == 0:
         raise SelectionUndefined(f"merge.objective {objective}: {obj.base} is undefined on these validation "
                                  f"predictions (no column with ground truth >= {FAR_DEPTH_M:g} m)")
+    return _constrained(pset, obj, base, mode, max_depth_m, heads)
+
+
+def _constrained(pset: PredictionSet, obj: Objective, base: PolicySearchResult, mode: str, max_depth_m: float,
+                 heads: str) -> PolicySearchResult:
+    """``base`` (the base objective's search) restricted to the cells ``obj``'s constraint allows.
+
+    Each constrained bin's merged error comes from a :class:`u2rle.merge.PolicyScorer` on
+    that bin's columns. Infeasible cells are NaN in ``table`` (never chosen; blank in the
+    heatmap) and ``info["feasible"]`` holds the mask. Among the cells the fixed thresholds
+    allow, the best feasible one is chosen; when none is, the better of the paper's
+    0.2 m / 5 m and merging nothing (``mode="initial"``, always feasible), recorded as
+    ``info["fallback"]``.
+    """
+    objective = obj.name
     feasible = np.ones(base.table.shape, dtype=bool)
     near: dict[str, Any] = {}
     # the baselines' feasibility: never merge, always merge, the paper's policy (as PolicyScorer.baselines)
@@ -140,24 +151,6 @@ def search_safe_policy(
     return PolicySearchResult(policy=policy, score=float(score), table=table, u_grid=base.u_grid,
                               d_grid=base.d_grid, objective=objective, higher_is_better=obj.higher_is_better,
                               baselines=baselines, info=info, fixed=dict(base.fixed))
-
-
-def search_merge_policy(
-    pset: PredictionSet,
-    objective: str = "depth_err_mean",
-    u_grid: Sequence[float] | None = None,
-    d_grid: Sequence[float] | None = None,
-    mode: str = "u2rle",
-    max_depth_m: float = MAX_DEPTH_M,
-    fixed_u: float | None = None,
-    fixed_d: float | None = None,
-    heads: str = "floor",
-) -> PolicySearchResult:
-    """The merge-threshold search for any ``merge.objective`` (arguments of :func:`u2rle.merge.search_policy`)."""
-    obj = get_objective(objective, "merge.objective", allowed=policy_objectives())
-    fn = search_safe_policy if obj.constraint is not None else search_policy
-    return fn(pset, objective, u_grid, d_grid, mode=mode, max_depth_m=max_depth_m, fixed_u=fixed_u,
-              fixed_d=fixed_d, heads=heads)
 
 
 def _has_far_column(samples: Sequence[Any], width: int, far_depth_m: float = FAR_DEPTH_M) -> bool:
