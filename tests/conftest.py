@@ -7,7 +7,14 @@ where they looked, only when that folder is absent.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import socket
+import subprocess
+import time
+import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -18,6 +25,54 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_ZIND_SAMPLE = REPO_ROOT.parent / "shared" / "data" / "zind_sample"
+# the shared trial config of the sweep tests: two stages that train in seconds
+TINY_TRIAL = {
+    "data": "synthetic:n=6,seed=11,val_size=3,test_size=3",
+    "width": 128,
+    "model": {"backbone": "resnet18", "compression": "cphc", "rnn_hidden": 32, "rnn_layers": 1},
+    "optim": {"epochs": 1, "batch_size": 3},
+    "workers": 0,
+}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def serving(cmd: list[str], port: int, log_path: Path, env: dict[str, str], timeout_s: float = 180,
+            cwd: Path | None = None) -> Iterator[tuple[str, subprocess.Popen, float]]:
+    """A model server ``cmd`` (listening on 127.0.0.1:``port``) in its own process group,
+    output to ``log_path``; yields ``(url, process, start-up seconds)`` once ``/ping``
+    answers 200, and stops the whole group afterwards (SIGTERM, then SIGKILL)."""
+    t0 = time.perf_counter()
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, cwd=cwd)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        while True:
+            if proc.poll() is not None:
+                raise AssertionError(f"{' '.join(cmd[:4])} exited with {proc.returncode}:\n"
+                                     f"{log_path.read_text()[-3000:]}")
+            if time.perf_counter() - t0 > timeout_s:
+                raise AssertionError(f"no answer on {url}/ping after {timeout_s:g} s:\n{log_path.read_text()[-3000:]}")
+            try:
+                with urllib.request.urlopen(url + "/ping", timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                time.sleep(0.25)
+        yield url, proc, time.perf_counter() - t0
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
 
 
 def zind_sample_root() -> Path:

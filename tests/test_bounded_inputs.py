@@ -12,8 +12,6 @@ import contextlib
 import http.client
 import json
 import os
-import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -28,6 +26,7 @@ import cv2
 import numpy as np
 import pytest
 
+from tests.conftest import free_port, serving
 from u2rle.bounded_image import (
     DEFAULT_MAX_PIXELS,
     MAX_PIXELS_ENV,
@@ -306,12 +305,6 @@ def peak_rss_kb(pid: int) -> int:
     return psutil.Process(pid).memory_info().rss // 1024
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def model_folder(checkpoints, tmp_path_factory):
     """The MLflow model of the untrained checkpoints (no tracking store)."""
@@ -329,37 +322,14 @@ def model_folder(checkpoints, tmp_path_factory):
 
 @contextlib.contextmanager
 def _serving(folder: Path, log_path: Path, *extra: str):
-    """``python -m pipelines.served_model`` on 127.0.0.1 in its own process group: yields (url, pid)."""
-    port = _free_port()
+    """``python -m pipelines.served_model`` on 127.0.0.1 in its own process group: yields (url, port, pid)."""
+    port = free_port()
     env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true", U2RLE_DEVICE="cpu", OMP_NUM_THREADS="1",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     cmd = [sys.executable, "-m", "pipelines.served_model", "-m", str(folder), "--host", "127.0.0.1",
            "--port", str(port), *extra]
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
-    url = f"http://127.0.0.1:{port}"
-    t0 = time.perf_counter()
-    try:
-        while True:
-            if proc.poll() is not None:
-                raise AssertionError(f"the server exited with {proc.returncode}:\n{log_path.read_text()[-3000:]}")
-            if time.perf_counter() - t0 > SERVE_START_TIMEOUT_S:
-                raise AssertionError(f"no answer on {url}/ping:\n{log_path.read_text()[-3000:]}")
-            try:
-                with urllib.request.urlopen(url + "/ping", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                time.sleep(0.25)
+    with serving(cmd, port, log_path, env, SERVE_START_TIMEOUT_S, cwd=ROOT) as (url, proc, _):
         yield url, port, proc.pid
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
 
 
 def _post(url: str, body: bytes, timeout: float = 120) -> tuple[int, dict]:

@@ -10,9 +10,6 @@ import hashlib
 import json
 import os
 import shutil
-import signal
-import socket
-import subprocess
 import sys
 import time
 import urllib.error
@@ -25,18 +22,13 @@ import pytest
 import torch
 import yaml
 
+from tests.conftest import TINY_TRIAL, free_port, serving
 from u2rle.cli import main
 
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parent.parent
-TINY = {
-    "data": "synthetic:n=6,seed=11,val_size=3,test_size=3",
-    "width": 128,
-    "model": {"backbone": "resnet18", "compression": "cphc", "rnn_hidden": 32, "rnn_layers": 1},
-    "optim": {"epochs": 1, "batch_size": 3},
-    "workers": 0,
-}
+TINY = TINY_TRIAL
 SERVE_START_TIMEOUT_S = 180
 
 
@@ -111,49 +103,18 @@ def test_sweep_registers_the_best_trial_as_champion(sweep, tmp_path):
     assert (folder / "input_example.json").is_file()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextlib.contextmanager
 def _served(model_uri: str, tracking_uri: str, log_path: Path):
     """``mlflow models serve`` in its own process group; yields (url, start-up seconds)."""
-    port = _free_port()
+    port = free_port()
     bindir = str(Path(sys.executable).parent)
     env = dict(os.environ, MLFLOW_TRACKING_URI=tracking_uri, MLFLOW_DISABLE_TELEMETRY="true",
                PATH=bindir + os.pathsep + os.environ.get("PATH", ""),
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), U2RLE_DEVICE="cpu")
     cmd = [sys.executable, "-m", "mlflow", "models", "serve", "-m", model_uri, "--env-manager", "local",
            "--host", "127.0.0.1", "--port", str(port)]
-    t0 = time.perf_counter()
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        while True:
-            if proc.poll() is not None:
-                raise AssertionError(f"mlflow models serve exited with {proc.returncode}:\n"
-                                     f"{log_path.read_text()[-3000:]}")
-            if time.perf_counter() - t0 > SERVE_START_TIMEOUT_S:
-                raise AssertionError(f"no answer on {url}/ping after {SERVE_START_TIMEOUT_S} s:\n"
-                                     f"{log_path.read_text()[-3000:]}")
-            try:
-                with urllib.request.urlopen(url + "/ping", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                time.sleep(0.25)
-        yield url, time.perf_counter() - t0
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
+    with serving(cmd, port, log_path, env, SERVE_START_TIMEOUT_S) as (url, _, startup_s):
+        yield url, startup_s
 
 
 def _port_owner(url: str) -> int:

@@ -16,16 +16,12 @@ from pathlib import Path
 import pytest
 import yaml
 
+from tests.conftest import TINY_TRIAL
+
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parent.parent
-TINY = {
-    "data": "synthetic:n=6,seed=11,val_size=3,test_size=3",
-    "width": 128,
-    "model": {"backbone": "resnet18", "compression": "cphc", "rnn_hidden": 32, "rnn_layers": 1},
-    "optim": {"epochs": 1, "batch_size": 3},
-    "workers": 0,
-}
+TINY = TINY_TRIAL
 
 
 def _space(tmp_path: Path, name: str, space: dict, search: dict, **extra) -> Path:
