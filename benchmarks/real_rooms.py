@@ -160,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ft-name", default="finetune",
                     help="name of the fine-tune arm (a second fine-tune from later weights gets its own)")
     ap.add_argument("--report-only", action="store_true", help="rewrite results.md from results.json and stop")
+    ap.add_argument("--compare", nargs="+", type=Path, metavar="DIR",
+                    help="several --out folders (e.g. two encoders, two seeds each): write one table and one plot "
+                         "of held-out 2D IoU against samples seen, per encoder and seed, into --out, and stop")
     ap.add_argument("--policy-on-train", action="store_true",
                     help="also score each arm's last models with merge thresholds searched (objective iou2d) on "
                          "the training rooms' real panoramas: never on the held-out rooms")
@@ -175,6 +178,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--figures-policy", choices=["paper", "train"], default="paper",
                     help="merge policy of the figures: the paper's 0.2 m / 5 m, or the one --policy-on-train searched")
     args = ap.parse_args(argv)
+    if args.compare:
+        runs = [json.loads((d / "results.json").read_text()) for d in args.compare]
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "compare.md").write_text(_compare_markdown(runs, args.compare))
+        _compare_plot(runs, args.out / "compare_iou_vs_samples.png")
+        print(f"wrote {args.out / 'compare.md'} and {args.out / 'compare_iou_vs_samples.png'}")
+        return 0
     if args.report_only:
         results = json.loads((args.out / "results.json").read_text())
         (args.out / "results.md").write_text(_markdown(results))
@@ -575,6 +585,61 @@ def _plot(results: dict[str, Any], path: Path) -> None:
             x = [q["samples_seen"] for q in pts]
             ax.plot(x, [100 * q["iou2d"] for q in pts], "o-", color=colour, label=f"{arm} (merged)")
             ax.plot(x, [100 * q["iou2d_refine"] for q in pts], "x--", color=colour, label=f"{arm} (refinement)")
+    ax.set_xlabel("training samples seen (both stages)")
+    ax.set_ylabel("2D IoU on held-out ZInD rooms (%)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _run_label(results: dict[str, Any]) -> str:
+    p = results["protocol"]
+    return f"{_encoder_label(p)}, seed {p.get('seed', 0)}"
+
+
+def _pretrain_points(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """The ``real`` arm's points (synthetic pre-training only), by samples seen."""
+    return sorted((q for q in results["points"] if q["arm"] == "real"), key=lambda q: q["samples_seen"])
+
+
+def _compare_markdown(runs: list[dict[str, Any]], dirs: list[Path]) -> str:
+    """One row per run and scored epoch of its ``real`` arm: the three stages' held-out 2D IoU."""
+    lines = ["# Real rooms: encoders side by side", "",
+             "Held-out ZInD sample rooms (never trained on, never in the appearance bank); each run's "
+             "`real` arm (synthetic rooms wearing real appearance), merged with the paper's 0.2 m / 5 m policy. "
+             "Folders: " + ", ".join(f"`{d.name}`" for d in dirs) + ".", "",
+             "| encoder | epoch | samples seen (both stages) | initial % | refinement alone % | merged % "
+             "| refinement - initial (points) | merged - initial (points) | depth err 1-4 m, merged (m) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for res in runs:
+        for q in _pretrain_points(res):
+            lines.append(f"| {_run_label(res)} | {q['epoch']} | {q['samples_seen']} | {100 * q['iou2d_initial']:.1f} "
+                         f"| {100 * q['iou2d_refine']:.1f} | {100 * q['iou2d']:.1f} "
+                         f"| {100 * (q['iou2d_refine'] - q['iou2d_initial']):+.1f} "
+                         f"| {100 * (q['iou2d'] - q['iou2d_initial']):+.1f} | {q['depth_err_1_4m']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def _compare_plot(runs: list[dict[str, Any]], path: Path) -> None:
+    """Held-out 2D IoU (initial, refinement alone, merged) against samples seen, one colour a run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    colours = itertools.cycle(["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"])
+    for res, colour in zip(runs, colours, strict=False):  # the cycle never ends
+        pts = _pretrain_points(res)
+        if not pts:
+            continue
+        x = [q["samples_seen"] for q in pts]
+        label = _run_label(res)
+        ax.plot(x, [100 * q["iou2d_initial"] for q in pts], "o-", color=colour, label=f"{label}: initial")
+        ax.plot(x, [100 * q["iou2d_refine"] for q in pts], "x--", color=colour, label=f"{label}: refinement")
+        ax.plot(x, [100 * q["iou2d"] for q in pts], "s:", color=colour, label=f"{label}: merged")
     ax.set_xlabel("training samples seen (both stages)")
     ax.set_ylabel("2D IoU on held-out ZInD rooms (%)")
     ax.grid(alpha=0.3)

@@ -64,3 +64,29 @@ def test_report_prints_the_hires_and_inference_rows(rr):
     assert "(the anneal arm) | 7500 | 59.4 | 0.370 |" in md
     assert "| mirror | 59.4 | 54.1 | 59.0 |" in md
     assert "| merged: floor plan | 58.5 |" in md
+
+
+def test_compare_table_and_plot_of_two_encoders(rr, tmp_path):
+    def run(backbone, pretrained, points):
+        return {"protocol": {"backbone": backbone, "pretrained": pretrained, "seed": 1},
+                "points": [{"arm": "real", "epoch": e, "samples_seen": 600 * e, "iou2d": m, "iou2d_initial": i,
+                            "iou2d_refine": r, "depth_err_1_4m": 0.5} for e, (i, r, m) in enumerate(points, 1)]
+                + [{"arm": "ft", "epoch": 1, "samples_seen": 9999, "iou2d": 0.9, "iou2d_initial": 0.9,
+                    "iou2d_refine": 0.9, "depth_err_1_4m": 0.1}]}
+
+    dirs = []
+    for name, res in (("a", run("efficientnet-lite0", "imagenet", [(0.48, 0.45, 0.49), (0.60, 0.61, 0.62)])),
+                      ("b", run("resnet18", None, [(0.39, 0.41, 0.39)]))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(__import__("json").dumps(res))
+        dirs.append(str(tmp_path / name))
+    assert rr.main(["--compare", *dirs, "--out", str(tmp_path / "cmp")]) == 0
+    md = (tmp_path / "cmp" / "compare.md").read_text()
+    rows = [ln for ln in md.splitlines() if ln.startswith("| efficientnet") or ln.startswith("| ResNet")]
+    # the real arm's epochs only (the fine-tune's point is not a pre-training point), differences by hand
+    assert rows == [
+        "| efficientnet-lite0 from imagenet weights, seed 1 | 1 | 600 | 48.0 | 45.0 | 49.0 | -3.0 | +1.0 | 0.500 |",
+        "| efficientnet-lite0 from imagenet weights, seed 1 | 2 | 1200 | 60.0 | 61.0 | 62.0 | +1.0 | +2.0 | 0.500 |",
+        "| ResNet-18 from random init, seed 1 | 1 | 600 | 39.0 | 41.0 | 39.0 | +2.0 | +0.0 | 0.500 |",
+    ]
+    assert (tmp_path / "cmp" / "compare_iou_vs_samples.png").stat().st_size > 10_000
