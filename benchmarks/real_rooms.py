@@ -567,24 +567,17 @@ def _figures(args: argparse.Namespace, results: dict[str, Any]) -> None:
           f"{args.out / 'overlays'}", flush=True)
 
 
-def _plot(results: dict[str, Any], path: Path) -> None:
-    """2D IoU (merged and refinement stage) on the held-out rooms against samples seen, per arm."""
+def _iou_figure(lines: list[tuple[list[int], list[float], str, str, str]], path: Path,
+                size: tuple[float, float] = (6, 4)) -> None:
+    """Held-out 2D IoU (%) against samples seen: one ``(x, y, style, colour, label)`` a line."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    seen = list(dict.fromkeys(q["arm"] for q in results["points"]))  # first appearance: stable colours
-    arms = [a for a in ("procedural", "real") if a in seen] + [a for a in seen if a not in ("procedural", "real")]
-    colours = itertools.cycle(["tab:grey", "tab:blue", "tab:green", "tab:orange", "tab:red", "tab:purple",
-                               "tab:brown", "tab:pink", "tab:olive", "tab:cyan"])
-    for arm, colour in zip(arms, colours, strict=False):  # the cycle never ends
-        pts = sorted((q for q in results["points"] if q["arm"] == arm), key=lambda q: q["samples_seen"])
-        if pts:
-            x = [q["samples_seen"] for q in pts]
-            ax.plot(x, [100 * q["iou2d"] for q in pts], "o-", color=colour, label=f"{arm} (merged)")
-            ax.plot(x, [100 * q["iou2d_refine"] for q in pts], "x--", color=colour, label=f"{arm} (refinement)")
+    fig, ax = plt.subplots(figsize=size)
+    for x, y, style, colour, label in lines:
+        ax.plot(x, y, style, color=colour, label=label)
     ax.set_xlabel("training samples seen (both stages)")
     ax.set_ylabel("2D IoU on held-out ZInD rooms (%)")
     ax.grid(alpha=0.3)
@@ -592,6 +585,22 @@ def _plot(results: dict[str, Any], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _plot(results: dict[str, Any], path: Path) -> None:
+    """2D IoU (merged and refinement stage) on the held-out rooms against samples seen, per arm."""
+    seen = list(dict.fromkeys(q["arm"] for q in results["points"]))  # first appearance: stable colours
+    arms = [a for a in ("procedural", "real") if a in seen] + [a for a in seen if a not in ("procedural", "real")]
+    colours = itertools.cycle(["tab:grey", "tab:blue", "tab:green", "tab:orange", "tab:red", "tab:purple",
+                               "tab:brown", "tab:pink", "tab:olive", "tab:cyan"])
+    lines = []
+    for arm, colour in zip(arms, colours, strict=False):  # the cycle never ends
+        pts = sorted((q for q in results["points"] if q["arm"] == arm), key=lambda q: q["samples_seen"])
+        if pts:
+            x = [q["samples_seen"] for q in pts]
+            lines += [(x, [100 * q["iou2d"] for q in pts], "o-", colour, f"{arm} (merged)"),
+                      (x, [100 * q["iou2d_refine"] for q in pts], "x--", colour, f"{arm} (refinement)")]
+    _iou_figure(lines, path)
 
 
 def _run_label(results: dict[str, Any]) -> str:
@@ -624,29 +633,16 @@ def _compare_markdown(runs: list[dict[str, Any]], dirs: list[Path]) -> str:
 
 def _compare_plot(runs: list[dict[str, Any]], path: Path) -> None:
     """Held-out 2D IoU (initial, refinement alone, merged) against samples seen, one colour a run."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
     colours = itertools.cycle(["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"])
+    lines = []
     for res, colour in zip(runs, colours, strict=False):  # the cycle never ends
-        pts = _pretrain_points(res)
-        if not pts:
-            continue
+        pts, label = _pretrain_points(res), _run_label(res)
         x = [q["samples_seen"] for q in pts]
-        label = _run_label(res)
-        ax.plot(x, [100 * q["iou2d_initial"] for q in pts], "o-", color=colour, label=f"{label}: initial")
-        ax.plot(x, [100 * q["iou2d_refine"] for q in pts], "x--", color=colour, label=f"{label}: refinement")
-        ax.plot(x, [100 * q["iou2d"] for q in pts], "s:", color=colour, label=f"{label}: merged")
-    ax.set_xlabel("training samples seen (both stages)")
-    ax.set_ylabel("2D IoU on held-out ZInD rooms (%)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        for key, style, stage in (("iou2d_initial", "o-", "initial"), ("iou2d_refine", "x--", "refinement"),
+                                  ("iou2d", "s:", "merged")):
+            if pts:
+                lines.append((x, [100 * q[key] for q in pts], style, colour, f"{label}: {stage}"))
+    _iou_figure(lines, path, size=(7, 4.5))
 
 
 def _markdown(results: dict[str, Any]) -> str:

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.conftest import free_port, serving
+from pipelines.mlflow_server import free_port
 from u2rle.bounded_image import (
     DEFAULT_MAX_PIXELS,
     MAX_PIXELS_ENV,
@@ -38,7 +38,7 @@ from u2rle.bounded_image import (
 )
 from u2rle.cli import main
 
-from .conftest import untrained_checkpoints
+from .conftest import serving, untrained_checkpoints
 
 ROOT = Path(__file__).resolve().parent.parent
 BIG_W, BIG_H = 30000, 15000

@@ -19,16 +19,11 @@ import yaml
 
 from pipelines.mlflow_server import MlflowServer, free_port
 
+from .conftest import TINY_TRIAL
 from .test_storage import s3, s3_server  # noqa: F401 - the real local S3 server (fixtures)
 
 ROOT = Path(__file__).resolve().parent.parent
-TINY = {
-    "data": "synthetic:n=6,seed=11,val_size=3,test_size=3",
-    "width": 128,
-    "model": {"backbone": "resnet18", "compression": "cphc", "rnn_hidden": 32, "rnn_layers": 1},
-    "optim": {"epochs": 2, "batch_size": 3},
-    "workers": 0,
-}
+TINY = {**TINY_TRIAL, "optim": {"epochs": 2, "batch_size": 3}}  # two epochs: a run to interrupt
 
 
 def _space(tmp_path: Path, name: str, nus: list[float]) -> Path:

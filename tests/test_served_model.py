@@ -22,7 +22,8 @@ import pytest
 import torch
 import yaml
 
-from tests.conftest import TINY_TRIAL, free_port, serving
+from pipelines.mlflow_server import free_port
+from tests.conftest import TINY_TRIAL, serving
 from u2rle.cli import main
 
 pytestmark = pytest.mark.slow
