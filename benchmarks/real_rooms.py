@@ -645,6 +645,18 @@ def _compare_plot(runs: list[dict[str, Any]], path: Path) -> None:
     _iou_figure(lines, path, size=(7, 4.5))
 
 
+def _refine_recipe(protocol: dict[str, Any]) -> str:
+    """`` Refinement stage: ...`` for the recipe options a run used, else ``""``."""
+    parts = []
+    if protocol.get("refine_init"):
+        parts.append(f"warm-started from the {protocol['refine_init']} stage (every shared tensor)")
+    if protocol.get("refine_far_frac") is not None:
+        parts.append(f"{100 * protocol['refine_far_frac']:g} % far-profile rooms")
+    if protocol.get("refine_floor_weight"):
+        parts.append(f"loss.floor_weight {protocol['refine_floor_weight']}")
+    return f" Refinement stage: {', '.join(parts)}." if parts else ""
+
+
 def _markdown(results: dict[str, Any]) -> str:
     p = results["protocol"]
     lines = [
@@ -654,7 +666,7 @@ def _markdown(results: dict[str, Any]) -> str:
         f"Appearance bank rooms: {', '.join(p.get('appearance_rooms', []))}. "
         f"{p['width'] // 2}x{p['width']}, {_encoder_label(p)} (seed {p.get('seed', 0)}), "
         f"{p['n']} synthetic rooms per epoch, "
-        f"merge policy {p['policy']}.", "",
+        f"merge policy {p['policy']}.{_refine_recipe(p)}", "",
         "| arm | epoch | samples seen (both stages) | 2D IoU merged % | 2D IoU initial % | 2D IoU refine % "
         "| depth err 1-4 m, merged (m) |",
         "|---|---:|---:|---:|---:|---:|---:|",
