@@ -99,8 +99,13 @@ def tiny_train_config(tmp_data: str = "synthetic:n=8,seed=0,val_size=4,test_size
 
 
 def load_benchmark(name: str):
-    """``benchmarks/<name>.py`` as a module (the benchmarks are scripts, not a package)."""
+    """``benchmarks/<name>.py`` as a module (the benchmarks are scripts, not a package: their
+    folder goes on ``sys.path`` as it is for a script, for ``common``)."""
     import importlib.util
+    import sys
+
+    if str(REPO_ROOT / "benchmarks") not in sys.path:
+        sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
 
     spec = importlib.util.spec_from_file_location(f"{name}_bench", REPO_ROOT / "benchmarks" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
