@@ -12,13 +12,21 @@ from u2rle.config import ConfigError
 SPACES = Path(__file__).resolve().parent.parent / "search_spaces"
 
 
-@pytest.mark.parametrize("name", ["debug", "paper", "ablation"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in SPACES.glob("*.yaml")))
 def test_shipped_spaces_load(name):
     space = load_space(SPACES / f"{name}.yaml")
     cfg = space.trial_config()
     init, ref = cfg.stage_config("initial"), cfg.stage_config("refine")
     assert init.stage == "initial" and ref.stage == "refine"
     assert init.width == ref.width
+
+
+def test_lite0_recipe_warm_starts_a_far_rich_refinement_stage():
+    cfg = load_space(SPACES / "real_pretrain_lite0.yaml").trial_config()
+    init, ref = cfg.stage_config("initial"), cfg.stage_config("refine")
+    assert cfg.refine_init == "initial"
+    assert (init.model.backbone, init.model.pretrained) == ("efficientnet-lite0", "imagenet")
+    assert ref.loss.floor_weight == "metric" and "far_frac=0.4" in ref.data and "far_frac" not in init.data
 
 
 def test_paper_space_centre_is_the_paper():
