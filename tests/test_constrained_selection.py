@@ -198,7 +198,8 @@ def test_farwall_spaces_select_safely(name):
     cfg = space.trial_config()
     ref = cfg.stage_config("refine")
     assert cfg.merge.select_refine == "merged" and ref.select_fallback == "depth_err_mean"
-    if name == "farwall_real":  # real appearance from the ZInD sample's training rooms only
+    if name == "farwall_real":  # real appearance from the ZInD sample's training rooms only, the pretrained encoder
+        assert (ref.model.backbone, ref.model.pretrained) == ("efficientnet-lite0", "imagenet")
         for spec in (ref.data, cfg.stage_config("initial").data, cfg.shared["val_data"], cfg.test_data):
             assert "appearance=zind:" in spec and "appearance_split=train" in spec and "holdout=zind:" in spec
             assert "clutter=home" in spec and "camera=real" in spec
