@@ -164,13 +164,34 @@ def max_body_bytes_setting(max_body_mb: float | None = None) -> int:
     return max(1, int(mb * 2**20))
 
 
+DRAIN_MAX_BYTES = 256 * 2**20  # the most of a refused body read (and thrown away) before answering
+DRAIN_S = 10.0  # and for how long
+
+
+async def _drain(receive: Receive, max_bytes: int = DRAIN_MAX_BYTES, max_s: float = DRAIN_S) -> None:
+    """Read and discard the rest of a request body, within a byte and a time budget."""
+    loop = asyncio.get_running_loop()
+    deadline, size = loop.time() + max_s, 0
+    while size <= max_bytes:
+        try:
+            message = await asyncio.wait_for(receive(), max(0.0, deadline - loop.time()))
+        except TimeoutError:
+            return
+        if message["type"] == "http.disconnect" or not message.get("more_body", False):
+            return
+        size += len(message.get("body", b""))
+
+
 class BodyLimit:
     """ASGI middleware in front of MLflow's scoring app: bounded request bodies.
 
-    A request that declares a ``Content-Length`` beyond ``max_bytes`` gets HTTP 413 before
-    any of its body is read; a body sent without one (chunked) is read up to ``max_bytes``
-    and refused the moment it goes beyond. (The server then discards the rest of the body
-    without keeping it, so the client reads the answer.) At most ``max_concurrent`` requests
+    A request that declares a ``Content-Length`` beyond ``max_bytes`` is refused with HTTP 413
+    without keeping any of its body; a body sent without one (chunked) is read up to
+    ``max_bytes`` and refused the moment it goes beyond. Before the 413 the rest of the body
+    is read and thrown away (up to :data:`DRAIN_MAX_BYTES` and :data:`DRAIN_S` seconds, in
+    chunks, holding no slot): a server that answered and closed while the client was still
+    sending would reset the connection, and the client would see a broken pipe instead of
+    the answer (HTTP servers' "lingering close"). At most ``max_concurrent`` requests
     with a body are read and run at once: the others wait, their bodies unread, so the peak
     memory is ``max_concurrent`` times that of one bounded request. Requests without a body
     (``GET /ping``, ``/health``, ``/version``) pass at once, whatever the others do.
@@ -194,28 +215,32 @@ class BodyLimit:
             await self._refuse(send, 400, "BAD_REQUEST", "the Content-Length header is not a number")
             return
         if declared is not None and declared > self.max_bytes:
+            await _drain(receive)
             await self._too_large(send, f"a request body of {declared} bytes")
             return
         if self._slots is None:
-            await self._forward(scope, receive, send)
-            return
-        async with self._slots:
-            await self._forward(scope, receive, send)
+            too_large = await self._forward(scope, receive, send)
+        else:
+            async with self._slots:
+                too_large = await self._forward(scope, receive, send)
+        if too_large:  # the slot is free again while the rest of the body is thrown away
+            await _drain(receive)
+            await self._too_large(send, f"a request body of more than {self.max_bytes} bytes")
 
-    async def _forward(self, scope: Scope, receive: Receive, send: Send) -> None:
-        """Read the body (up to the limit), then hand it to the app in one message."""
+    async def _forward(self, scope: Scope, receive: Receive, send: Send) -> bool:
+        """Read the body (up to the limit), then hand it to the app in one message; ``True``
+        (nothing answered yet) when the body went beyond the limit."""
         chunks: list[bytes] = []
         size = 0
         while True:
             message = await receive()
             if message["type"] == "http.disconnect":  # the client went away: nothing to answer
-                return
+                return False
             chunk = message.get("body", b"")
             size += len(chunk)
             if size > self.max_bytes:
                 chunks.clear()
-                await self._too_large(send, f"a request body of more than {self.max_bytes} bytes")
-                return
+                return True
             chunks.append(chunk)
             if not message.get("more_body", False):
                 break
@@ -228,6 +253,7 @@ class BodyLimit:
             return await receive()
 
         await self.app(scope, replay, send)
+        return False
 
     @staticmethod
     def _content_length(scope: Scope) -> int | None:

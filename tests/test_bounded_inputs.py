@@ -242,11 +242,16 @@ def _asgi_call(app, method: str, body_chunks: list[bytes], headers: list[tuple[b
         return incoming.pop(0) if incoming else {"type": "http.disconnect"}
 
     async def send(message):
+        if message["type"] == "http.response.start":
+            unread.append(len(incoming))  # body messages the client had still to send when answered
         sent.append(message)
+
+    unread: list[int] = []
 
     scope = {"type": "http", "method": method, "path": "/invocations", "headers": headers}
     asyncio.run(app(scope, receive, send))
     status = next(m["status"] for m in sent if m["type"] == "http.response.start")
+    _asgi_call.unread = unread[0]
     return status, b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
 
 
@@ -264,12 +269,15 @@ def test_body_limit_middleware():
 
     app = BodyLimit(inner, max_bytes=10)
     # declared too large: refused before reading, the app never runs
-    status, body = _asgi_call(app, "POST", [b"x" * 11], [(b"content-length", b"11")])
+    status, body = _asgi_call(app, "POST", [b"x" * 4, b"x" * 4, b"x" * 4], [(b"content-length", b"12")])
     assert status == 413 and seen == []
-    assert "11 bytes is beyond the server's limit of 10 bytes" in json.loads(body)["message"]
-    # streamed (no Content-Length) beyond the limit: refused when it goes beyond
-    status, body = _asgi_call(app, "POST", [b"x" * 6, b"x" * 6, b"x" * 6], [])
+    assert "12 bytes is beyond the server's limit of 10 bytes" in json.loads(body)["message"]
+    # ... after the body was read and thrown away: a client still sending would see a broken pipe
+    assert _asgi_call.unread == 0
+    # streamed (no Content-Length) beyond the limit: refused when it goes beyond, the rest thrown away
+    status, body = _asgi_call(app, "POST", [b"x" * 6, b"x" * 6, b"x" * 6, b"x" * 6], [])
     assert status == 413 and seen == [] and "more than 10 bytes" in json.loads(body)["message"]
+    assert _asgi_call.unread == 0
     # within the limit: the app reads the whole body at once
     assert _asgi_call(app, "POST", [b"abc", b"defg"], []) == (200, b"ok") and seen == [b"abcdefg"]
     assert _asgi_call(app, "POST", [b"x"], [(b"content-length", b"lots")])[0] == 400
