@@ -24,6 +24,11 @@ def zind_sample() -> Path:
     return Path(os.environ.get("U2RLE_ZIND_SAMPLE") or ROOT.parent / "shared" / "data" / "zind_sample")
 
 
+# the held-out protocol of docs/results.md on the ZInD sample: every panorama of a room (not only
+# the primary one), split by complete room; the test split is room 06 (12 panoramas)
+ZIND_OPTIONS = "selection=all,require_flat_ceiling=false,val_fraction=0.15,test_fraction=0.35,split_seed=2"
+
+
 def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

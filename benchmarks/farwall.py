@@ -41,7 +41,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from common import zind_sample  # noqa: E402
+from common import ZIND_OPTIONS, zind_sample  # noqa: E402
 
 from u2rle.config import load_config, to_dict  # noqa: E402
 from u2rle.data import open_spec  # noqa: E402
@@ -62,10 +62,12 @@ TRAIN_N = 300
 TRAIN_DATA = f"synthetic:n={TRAIN_N},seed=0,val_size=40,test_size=10,{RENDER}"
 DEFAULT_VAL = f"{TRAIN_DATA},split=val"
 FAR_VAL = f"synthetic:n=40,seed=0,profile=far,val_size=40,split=val,{RENDER}"
-# real appearance: textures from the ZInD sample's training rooms only (appearance_split
-# train; holdout refuses a bank holding any of its test rooms), home clutter, the real camera
+# real appearance: textures from the ZInD sample's training rooms only, split as in
+# docs/results.md (appearance_split train; holdout refuses a bank holding any of its test
+# rooms, the held-out real rooms scored below), home clutter, the real camera
 ZIND = str(zind_sample())
-REAL = f"clutter=home,camera=real,appearance=zind:{ZIND},appearance_split=train,holdout=zind:{ZIND}"
+ZIND_SOURCE = f"zind:{ZIND};{ZIND_OPTIONS.replace(',', ';')}"
+REAL = f"clutter=home,camera=real,appearance={ZIND_SOURCE},appearance_split=train,holdout={ZIND_SOURCE}"
 # test sets (and the validation split of the same spec, for the threshold search); far_real
 # is the far profile's rooms of the same seed wearing real appearance (same geometry)
 EVAL_SETS = {
@@ -73,6 +75,10 @@ EVAL_SETS = {
     "default": f"synthetic:n=100,seed=12,val_size=40,test_size=100,{RENDER}",
     "far_real": f"synthetic:n=100,seed=11,profile=far,val_size=40,test_size=100,{REAL},{RENDER}",
 }
+# the held-out real rooms of docs/results.md (the appearance bank holds none of them), scored
+# with the paper's policy, the far_real set's safe selection and a policy searched on the
+# sample's training rooms' panoramas (never the held-out ones)
+ZIND_SET = f"zind:{ZIND},{ZIND_OPTIONS}"
 SAFE_OBJECTIVE = "far_depth_err_safe"  # the safe selection of the merge (u2rle.objectives)
 INITIAL_EPOCHS = 10
 EPOCHS = 6  # every refinement variant
@@ -84,6 +90,14 @@ FAR40_VAL = f"synthetic:n={TRAIN_N},seed=0,far_frac=0.4,val_size=120,split=val,{
 # the same rooms wearing real appearance: the real-appearance recipe trains and validates on them
 FAR40_REAL = FAR40.replace(f",{RENDER}", f",{REAL},{RENDER}")
 FAR40_REAL_VAL = FAR40_VAL.replace(f",{RENDER}", f",{REAL},{RENDER}")
+TRAIN_REAL = TRAIN_DATA.replace(f",{RENDER}", f",{REAL},{RENDER}")
+# the encoder and the initial stage's rooms of a recipe: "procedural" is the landed study
+# (ResNet-18 from random weights, procedural appearance); "real" is farwall_real.yaml's
+# (EfficientNet-Lite0 from its ImageNet weights, the initial stage on real-appearance rooms)
+RECIPES = {
+    "procedural": (["model.backbone=resnet18"], TRAIN_DATA),
+    "real": (["model.backbone=efficientnet-lite0", "model.pretrained=imagenet"], TRAIN_REAL),
+}
 # the variants run for every seed of the seed study (--seed 1, 2, ...)
 SEED_VARIANTS = ("baseline", "combo", "combo_val", "combo_long", "combo_real")
 # the seed variants docs/results.md prints in full (docs/farwall.md prints every one)
@@ -96,6 +110,8 @@ OUT = BASE / "seed0"
 SHARED: list[str] = []
 INITIAL: list[str] = []
 INITIAL_CKPT = OUT / "stages" / "initial" / "best.pt"
+INITIAL_DATA = TRAIN_DATA
+RECIPE = "procedural"
 VARIANTS: dict[str, tuple[list[str], str]] = {}
 
 
@@ -110,17 +126,21 @@ def _refine(*extra: str, data: str = TRAIN_DATA, epochs: int | None = None, val:
             f"optim.epochs={REFINE_EPOCHS if epochs is None else epochs}", *extra]
 
 
-def configure(seed: int, width: int = 256, initial_epochs: int = INITIAL_EPOCHS, epochs: int = EPOCHS) -> None:
-    """Point the study at one training seed (and resolution, epochs): its folder, stage
-    configs and variants. The default setting lives in ``seed<S>``, others in
-    ``w<W>-i<E1>-r<E2>-seed<S>``."""
-    global SEED, OUT, SHARED, INITIAL, INITIAL_CKPT, VARIANTS, WIDTH, INITIAL_RUN_EPOCHS, REFINE_EPOCHS
-    SEED, WIDTH, INITIAL_RUN_EPOCHS, REFINE_EPOCHS = seed, width, initial_epochs, epochs
+def configure(seed: int, width: int = 256, initial_epochs: int = INITIAL_EPOCHS, epochs: int = EPOCHS,
+              recipe: str = "procedural") -> None:
+    """Point the study at one training seed (and resolution, epochs, recipe): its folder,
+    stage configs and variants. The default setting lives in ``seed<S>``, others in
+    ``w<W>-i<E1>-r<E2>-seed<S>``; the real recipe's folders start with ``real-``."""
+    global SEED, OUT, SHARED, INITIAL, INITIAL_CKPT, INITIAL_DATA, RECIPE, VARIANTS, WIDTH, INITIAL_RUN_EPOCHS
+    global REFINE_EPOCHS
+    SEED, WIDTH, INITIAL_RUN_EPOCHS, REFINE_EPOCHS, RECIPE = seed, width, initial_epochs, epochs, recipe
+    encoder, INITIAL_DATA = RECIPES[recipe]
     default = (width, initial_epochs, epochs) == (256, INITIAL_EPOCHS, EPOCHS)
-    OUT = BASE / (f"seed{seed}" if default else f"w{width}-i{initial_epochs}-r{epochs}-seed{seed}")
-    SHARED = [f"width={width}", "model.backbone=resnet18", "model.compression=cphc", "model.rnn_hidden=64",
+    OUT = BASE / (("" if recipe == "procedural" else f"{recipe}-")
+                  + (f"seed{seed}" if default else f"w{width}-i{initial_epochs}-r{epochs}-seed{seed}"))
+    SHARED = [f"width={width}", *encoder, "model.compression=cphc", "model.rnn_hidden=64",
               "model.rnn_layers=1", "optim.batch_size=8", "optim.lr=0.0005", "workers=0", f"seed={seed}"]
-    INITIAL = [*SHARED, "stage=initial", f'data="{TRAIN_DATA}"', f"optim.epochs={initial_epochs}",
+    INITIAL = [*SHARED, "stage=initial", f'data="{INITIAL_DATA}"', f"optim.epochs={initial_epochs}",
                "optim.schedule=cosine"]
     INITIAL_CKPT = OUT / "stages" / "initial" / "best.pt"
     warm = (f'init_checkpoint="{INITIAL_CKPT}"', "init_scope=shared")
@@ -257,12 +277,29 @@ def evaluate_run(refine_ckpt: Path) -> dict[str, Any]:
             "safe_policy": safe.policy.to_dict(), "safe_fallback": safe.info.get("fallback"),
             "val": {"initial": _short(val_rows["initial"]), "refine": _short(val_rows["refine"])},
         }
+    out["zind"] = evaluate_real_rooms(refine_ckpt, MergePolicy.from_dict(out["far_real"]["safe_policy"]))
     return out
+
+
+def evaluate_real_rooms(refine_ckpt: Path, far_real_safe: MergePolicy) -> dict[str, Any]:
+    """Both stages and three merges on the held-out real rooms (the ZInD sample's test split)."""
+    cache = OUT / "cache"
+    test = cached_predictions(INITIAL_CKPT, refine_ckpt, ZIND_SET, "test", cache, batch_size=16, device="cpu")
+    train_rooms = cached_predictions(INITIAL_CKPT, refine_ckpt, ZIND_SET, "train", cache, batch_size=16,
+                                     device="cpu")
+    on_train = search_policy(train_rooms, objective="iou2d").policy
+    rows = evaluate_predictions(test, MergePolicy())
+    return {"initial": _short(rows["initial"]), "refine": _short(rows["refine"]),
+            "merged_paper": _short(rows["merged"]),
+            "merged_safe": _short(evaluate_predictions(test, far_real_safe)["merged"]),
+            "merged_train_rooms": _short(evaluate_predictions(test, on_train)["merged"]),
+            "safe_policy": far_real_safe.to_dict(), "train_rooms_policy": on_train.to_dict(),
+            "n_panoramas": int(test.valid.shape[0])}
 
 
 def train_set_error(refine_ckpt: Path, n: int = 60) -> dict[str, Any]:
     """Both stages on the first ``n`` training rooms, un-augmented (the train side of the gap)."""
-    samples = open_spec(TRAIN_DATA, split="train")
+    samples = open_spec(INITIAL_DATA, split="train")
     samples = [samples[i] for i in range(n)]
     out = {}
     for stage, ckpt in (("initial", INITIAL_CKPT), ("refine", refine_ckpt)):
@@ -307,8 +344,9 @@ def run_variant(name: str) -> dict[str, Any]:
         "best": hist["best"], "history": hist["epochs"],
         "curve": json.loads(curve_path.read_text()) if curve_path.is_file() else [],
         "test": evaluate_run(ckpt), "train_set": train_set_error(ckpt), "bias": signed_bias(ckpt),
-        "seed": SEED, "width": WIDTH, "command": "OMP_NUM_THREADS=1 python benchmarks/farwall.py "
-        + ("" if OUT.name.startswith("seed") else
+        "seed": SEED, "width": WIDTH, "recipe": RECIPE, "command": "OMP_NUM_THREADS=1 python benchmarks/farwall.py "
+        + ("" if RECIPE == "procedural" else f"--recipe {RECIPE} ")
+        + ("" if (WIDTH, INITIAL_RUN_EPOCHS, REFINE_EPOCHS) == (256, INITIAL_EPOCHS, EPOCHS) else
            f"--width {WIDTH} --initial-epochs {INITIAL_RUN_EPOCHS} --epochs {REFINE_EPOCHS} ")
         + f"--seed {SEED} --only {name}",
     }
@@ -761,6 +799,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--width", type=int, default=256, help="panorama width (256: 128x256, 1024: 512x1024)")
     ap.add_argument("--initial-epochs", type=int, default=INITIAL_EPOCHS)
     ap.add_argument("--epochs", type=int, default=EPOCHS, help="refinement epochs")
+    ap.add_argument("--recipe", choices=sorted(RECIPES), default="procedural",
+                    help="procedural: ResNet-18, procedural initial stage; real: Lite0 (ImageNet), real-appearance "
+                    "initial stage (farwall_real.yaml)")
     ap.add_argument("--report", action="store_true", help="only write the tables into docs/farwall.md")
     ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "farwall.md")
     ap.add_argument("--results-doc", type=Path, default=ROOT / "docs" / "results.md",
@@ -774,7 +815,7 @@ def main(argv: list[str] | None = None) -> None:
     os.chdir(ROOT)
     seeds = [int(x) for x in args.seed.split(",")]
     for seed in seeds:
-        configure(seed, args.width, args.initial_epochs, args.epochs)
+        configure(seed, args.width, args.initial_epochs, args.epochs, args.recipe)
         _setup_logging(OUT / "farwall.log")
         names = args.only.split(",") if args.only else (list(VARIANTS) if seed == 0 else list(SEED_VARIANTS))
         unknown = [n for n in names if n not in VARIANTS]

@@ -4,7 +4,12 @@
 
 It imports HorizonNet's ``model.HorizonNet`` and ``inference.inference`` from the checkout
 given (nothing of it is copied here), builds ResNet-50 + LSTM with random weights, and
-then answers commands on stdin, one JSON line each on stdout:
+then answers commands on stdin, one JSON line each on stdout. Where ``torchvision`` does not
+import beside this torch build, ``horizonnet_shim/`` stands in for it (torchvision's
+ResNet-50 architecture in plain torch), so HorizonNet runs on the same build as u2rle; the
+ready line says which (``torchvision``). ``--precision bf16`` runs HorizonNet's network
+under the same CPU autocast as u2rle's bf16 (outputs cast back to fp32 for its numpy
+post-processing).
 
     post DIR   a folder pass as HorizonNet's inference.py does it: PIL decode, bicubic resize to
            1024x512, the network, its post-processing (peak finding, wall generation,
@@ -29,13 +34,23 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--horizonnet", type=Path, required=True, help="a checkout of sunset1995/HorizonNet")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     args = ap.parse_args()
     sys.path.insert(0, str(args.horizonnet.resolve()))
 
     import numpy as np
     import torch
-    import torchvision.models as tvm
     from PIL import Image
+
+    try:
+        import torchvision.models as tvm
+        vision = f"torchvision {__import__('torchvision').__version__}"
+    except (ImportError, OSError, RuntimeError):
+        for name in [m for m in sys.modules if m == "torchvision" or m.startswith("torchvision.")]:
+            del sys.modules[name]
+        sys.path.insert(0, str(Path(__file__).resolve().with_name("horizonnet_shim")))
+        import torchvision.models as tvm
+        vision = "shim (torchvision's ResNet-50 layout in plain torch)"
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -47,6 +62,14 @@ def main() -> int:
 
     torch.manual_seed(0)
     net = HorizonNet("resnet50", use_rnn=True).eval()
+    if args.precision == "bf16":
+        forward = net.forward
+
+        def autocast_forward(x):
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                return tuple(t.float() for t in forward(x))
+
+        net.forward = autocast_forward
     device = torch.device("cpu")
     out_dir = Path(tempfile.mkdtemp(prefix="hn-out-"))
 
@@ -70,7 +93,8 @@ def main() -> int:
                     net(x.to(device))
         return time.perf_counter() - t0
 
-    print(json.dumps({"ready": True, "torch": torch.__version__, "threads": torch.get_num_threads()}), flush=True)
+    print(json.dumps({"ready": True, "torch": torch.__version__, "threads": torch.get_num_threads(),
+                      "torchvision": vision, "precision": args.precision}), flush=True)
     for line in sys.stdin:
         cmd, _, where = line.strip().partition(" ")
         if cmd == "quit":

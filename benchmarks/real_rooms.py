@@ -52,7 +52,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import numpy as np  # noqa: E402
-from common import zind_sample  # noqa: E402
+from common import ZIND_OPTIONS, zind_sample  # noqa: E402
 
 from u2rle.config import from_dict, to_dict  # noqa: E402
 from u2rle.data import open_spec  # noqa: E402
@@ -62,7 +62,6 @@ from u2rle.merge import MergePolicy  # noqa: E402
 from u2rle.metrics import evaluate_predictions  # noqa: E402
 from u2rle.train import TrainConfig, train  # noqa: E402
 
-ZIND_OPTIONS = "selection=all,require_flat_ceiling=false,val_fraction=0.15,test_fraction=0.35,split_seed=2"
 POLICY = MergePolicy(u_threshold=0.2, distance_threshold=5.0)
 # arms trained on synthetic rooms only; every other arm is a fine-tune on the training panoramas
 PRETRAIN_ARMS = ("procedural", "real", "anneal")
