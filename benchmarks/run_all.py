@@ -3,8 +3,10 @@
     python benchmarks/run_all.py                 # everything (about 15-20 minutes on 2 cores)
     python benchmarks/run_all.py --quick         # fewer repeats, 256x512 model cases only
     python benchmarks/run_all.py --only two_stage,render
-    python benchmarks/run_all.py --only predict_folder --horizonnet /path/to/HorizonNet \
-        --hn-python /path/to/hn-venv/bin/python     # u2rle predict vs HorizonNet's inference
+    python benchmarks/run_all.py --only predict_folder --horizonnet /path/to/HorizonNet
+                                                 # u2rle predict vs HorizonNet's inference, same torch
+                                                 # build, fp32 with fp32 (and bf16 with bf16 on CPUs
+                                                 # with bf16 in hardware)
 
 ``results.json`` is a list of records ``{"name", "value", "unit", "config", "env", ...}``;
 run it on a quiet machine (these are wall-clock medians). Cases that start Ray run in a
@@ -77,13 +79,17 @@ def cases(quick: bool, horizonnet: str | None = None, hn_python: str | None = No
         ("registration", ["bench_sweep.py", "registration", "--repeats", "3"], True),
         # the served model under load: 8 concurrent clients x 50 real panoramas (a real server)
         ("serve", ["bench_serve.py", "--clients", "8", "--requests", "20" if quick else "50"], True),
+        # where predict's time goes, per layer group and stage (the tables of docs/speed.md), and
+        # what folding + fusion buys in fp32
+        ("profile", ["profile_predict.py", "--repeats", "3" if quick else "5", "--doc", str(ROOT / "docs" / "speed.md")],
+         False),
         # the GPU recipe: measured on CUDA, "not measured" records elsewhere
         ("gpu_check", ["gpu_check.py"], False),
     ]
     if horizonnet:
         out.append(("predict_folder", ["bench_predict.py", "--horizonnet", horizonnet,
                                        *(["--hn-python", hn_python] if hn_python else []),
-                                       "--rounds", "1" if quick else "3"], False))
+                                       "--rounds", "1" if quick else "2"], False))
     return out
 
 
@@ -96,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizonnet", default=os.environ.get("HORIZONNET_PATH"),
                     help="a checkout of sunset1995/HorizonNet (adds the predict_folder case)")
     ap.add_argument("--hn-python", default=os.environ.get("HORIZONNET_PYTHON"),
-                    help="a Python with torch + torchvision for HorizonNet")
+                    help="the Python that runs HorizonNet (default: this one, the same torch build)")
     args = ap.parse_args(argv)
     selected = cases(args.quick, args.horizonnet, args.hn_python)
     if args.only:

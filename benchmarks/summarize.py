@@ -67,6 +67,14 @@ HEADLINES = [
     ("horizonnet_folder_panos_per_s/network_only", "HorizonNet, network pass only, same run", "{:.3g} /s"),
     ("predict_vs_horizonnet_ratio", "`u2rle predict` ({u2rle_precision}) / HorizonNet inference.py "
      "({hn_precision}) panoramas per second, same run (target ≥ 2)", "{:.2f}×"),
+    ("predict_vs_horizonnet_ratio/fp32", "the same, both fp32 ({u2rle_model}; HorizonNet with {hn_torchvision}; "
+     "target ≥ 1.0)", "{:.2f}×"),
+    ("predict_vs_horizonnet_ratio/bf16", "the same, both bf16 (target ≥ 2.0){reason}", "{:.2f}×"),
+    ("predict_vs_horizonnet_ratio/efficientnet-lite0/fp32", "`u2rle predict` with {u2rle_model} / HorizonNet, both "
+     "fp32, same run (target ≥ 2.0)", "{:.2f}×"),
+    ("predict_fusion_speedup/resnet50", "fp32 forward of one stage ({model}), reference arithmetic / batch norms "
+     "folded + ReLU and adds fused (the default; outputs within {max_abs_diff:.0e})", "{:.2f}×"),
+    ("predict_fusion_speedup/efficientnet-lite0", "the same, {model}", "{:.2f}×"),
     ("model_cost/gmac/resnet50-cphc-initial", "{model}, one stage at {input}", "{:.1f} GMAC"),
     ("serve_p95_latency_s", "served model (`mlflow models serve`), {clients} clients × {requests_per_client} real "
      "panoramas, p95 latency ({served_model}, load average {load})", "{:.2f} s"),
@@ -80,6 +88,7 @@ HEADLINES = [
 ]
 
 BACKBONES = {"resnet18": "ResNet-18", "resnet34": "ResNet-34", "resnet50": "ResNet-50"}
+BACKBONES.update({f"efficientnet-lite{i}": f"EfficientNet-Lite{i}" for i in range(3)})
 COMPRESSIONS = {"hcm": "HCM", "cphc": "CPHC", "cphc-attn": "CPHC-attn"}
 
 
@@ -112,6 +121,10 @@ def _context(rec: dict[str, Any], recs: dict[str, dict[str, Any]]) -> dict[str, 
         key = "hn" if side == "horizonnet" else side
         ctx[f"{key}_model"] = sub.get("model", f"?{key}_model")
         ctx[f"{key}_precision"] = sub.get("precision", f"?{key}_precision")
+    ctx["hn_torchvision"] = (cfg.get("horizonnet") or {}).get("torchvision") or "torchvision"
+    ctx["reason"] = f": not measured, {cfg['reason']}" if cfg.get("reason") else ""
+    if isinstance(rec.get("max_abs_diff"), float):
+        ctx["max_abs_diff"] = rec["max_abs_diff"]
     failed = recs.get("serve_failed_requests")
     if rec["name"].startswith("serve_") and failed is not None and failed.get("env", {}).get("commit") == \
             env.get("commit"):
@@ -129,7 +142,9 @@ def label(rec: dict[str, Any], template: str, recs: dict[str, dict[str, Any]]) -
 def _built_params_m(cfg: dict[str, Any]) -> float:
     from u2rle.model import build_model, count_parameters
 
-    model = build_model(stage=cfg.get("stage", "initial"), backbone=cfg["backbone"], compression=cfg["compression"])
+    extra = {k: cfg[k] for k in ("rnn_hidden", "rnn_layers") if k in cfg}
+    model = build_model(stage=cfg.get("stage", "initial"), backbone=cfg["backbone"], compression=cfg["compression"],
+                        **extra)
     return count_parameters(model) / 1e6
 
 

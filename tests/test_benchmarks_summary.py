@@ -83,3 +83,19 @@ def test_records_carry_provenance_and_no_absolute_paths(tmp_path):
     assert str(REPO_ROOT) not in text and os.path.expanduser("~") + os.sep not in text
     bench_predict = (REPO_ROOT / "benchmarks" / "bench_predict.py").read_text()
     assert '"/work/' not in bench_predict
+
+
+def test_like_for_like_rows_name_both_precisions_and_say_why_one_is_missing(tmp_path):
+    summarize = load_benchmark("summarize")
+    hn = {"model": "ResNet-50 + LSTM (use_rnn)", "precision": "fp32", "torchvision": "shim (plain torch)"}
+    fp32 = {"backbone": "resnet50", "compression": "cphc", "precision": "fp32", "horizonnet": hn,
+            "u2rle": {"model": "ResNet-50 + CPHC, both stages", "precision": "fp32"}}
+    recs = [_rec("predict_vs_horizonnet_ratio/fp32", 1.25, fp32),
+            _rec("predict_vs_horizonnet_ratio/bf16", None, {"precision": "bf16", "reason": "no bf16 in hardware"}),
+            {**_rec("predict_fusion_speedup/resnet50", 1.6, {"backbone": "resnet50", "compression": "cphc"}),
+             "max_abs_diff": 2e-6}]
+    text = summarize.table(_write(tmp_path, recs), params_of=lambda cfg: 0.0)
+    assert "both fp32 (ResNet-50 + CPHC, both stages; HorizonNet with shim (plain torch)" in text
+    assert "| 1.25× |" in text
+    assert "both bf16 (target ≥ 2.0): not measured, no bf16 in hardware | not measured |" in text
+    assert "outputs within 2e-06" in text and "| 1.60× |" in text

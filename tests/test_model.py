@@ -478,13 +478,14 @@ def test_checkpoint_of_the_former_cphc_name_loads_as_cphc_attn(tmp_path) -> None
     assert isinstance(model_from_checkpoint(tmp_path / "new.pt")[0].compression, CPHC)
 
 
-def test_fold_batchnorm_keeps_the_function_and_removes_every_bn():
+@pytest.mark.parametrize("backbone", ["resnet18", "efficientnet-lite0"])
+def test_fold_batchnorm_keeps_the_function_and_removes_every_bn(backbone):
     import copy
 
     from u2rle.model.fuse import fold_batchnorm
 
     torch.manual_seed(0)
-    m = build_model(ModelConfig(stage="initial", backbone="resnet18", compression="cphc", rnn_hidden=16)).eval()
+    m = build_model(ModelConfig(stage="initial", backbone=backbone, compression="cphc", rnn_hidden=16)).eval()
     for mod in m.modules():  # non-trivial statistics, so a wrong fold shows
         if isinstance(mod, torch.nn.BatchNorm2d):
             mod.running_mean.normal_(0, 0.2)
@@ -493,7 +494,7 @@ def test_fold_batchnorm_keeps_the_function_and_removes_every_bn():
             mod.bias.data.normal_(0, 0.2)
     n_bn = sum(isinstance(x, torch.nn.BatchNorm2d) for x in m.modules())
     folded = copy.deepcopy(m)
-    assert fold_batchnorm(folded) == n_bn  # ResNet-18: 20, CPHC: 4
+    assert fold_batchnorm(folded) == n_bn  # ResNet-18: 20, Lite0: 1 + 47, CPHC: 4
     assert not any(isinstance(x, torch.nn.BatchNorm2d) for x in folded.modules())
     x = torch.rand(2, 3, 64, 128)
     with torch.no_grad():

@@ -203,6 +203,9 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
                         "runs it in hardware, else fp32")
     p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
                    help="NHWC tensors (default: on with bf16/fp16, off in fp32)")
+    p.add_argument("--fuse", action=argparse.BooleanOptionalAction, default=True,
+                   help="fold batch norms into the convolutions and fuse ReLU / residual adds on the CPU "
+                        "(rounding-level changes, about 1e-6 in fp32); --no-fuse: the reference arithmetic")
     p.add_argument("--device", default="auto")
     p.add_argument("--batch-size", type=int, help="panoramas per forward pass (default: 16 on CUDA, 4 on the CPU)")
     p.add_argument("--workers", type=int, default=2, help="background image decoders (0: none)")
@@ -237,7 +240,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     from u2rle.calibration import load_calibration
 
     options = {"width": args.width, "device": args.device, "precision": args.precision,
-               "channels_last": args.channels_last, "always_refine": args.always_refine}
+               "channels_last": args.channels_last, "always_refine": args.always_refine, "fuse": args.fuse}
     calibration = load_calibration(args.calibration) or (None if args.model else load_calibration(args.policy))
     if calibration is not None:
         options["calibration"] = calibration

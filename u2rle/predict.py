@@ -178,7 +178,7 @@ class Predictor:
     def __init__(self, initial: str | Path, refine: str | Path | None = None, policy: MergePolicy | None = None,
                  width: int | None = None, device: str = "auto", precision: str = "fp32",
                  channels_last: bool | None = False, always_refine: bool = False,
-                 calibration: Calibration | None = None) -> None:
+                 calibration: Calibration | None = None, fuse: bool = True) -> None:
         self.device = resolve_device(device)
         self.initial, ckpt = model_from_checkpoint(initial, self.device)
         if "sigma" not in self.initial.outputs:
@@ -195,11 +195,12 @@ class Predictor:
         for m in (self.initial, self.refine):
             if m is None:
                 continue
-            if self.precision != "fp32":  # fp32 keeps the reference arithmetic (see u2rle.model.fuse)
+            if fuse:  # rounding-level changes only (u2rle.model.fuse); fuse=False: the reference arithmetic
                 fold_batchnorm(m.eval())
-                if (self.precision == "bf16" and self.channels_last
-                        and pointwise_fusion_available(self.device, torch.bfloat16)):
-                    fuse_pointwise(m, torch.bfloat16)
+                dtype = {"bf16": torch.bfloat16, "fp32": torch.float32}.get(self.precision)
+                if (dtype is not None and (self.channels_last or dtype == torch.float32)
+                        and pointwise_fusion_available(self.device, dtype)):
+                    fuse_pointwise(m, dtype)
             if self.channels_last:
                 m.to(memory_format=torch.channels_last)
 

@@ -125,7 +125,7 @@ class SameWrapConv2d(nn.Conv2d):
         else:  # the last `left` columns before, the first `right` after
             x = torch.cat([x[..., x.shape[-1] - left:], x, x[..., :right]], dim=-1)  # (B, C, H, W + left + right)
         x = F.pad(x, (0, 0, top, bottom))  # (B, C, H + top + bottom, W + left + right)
-        return self._conv_forward(x, self.weight, None)
+        return self._conv_forward(x, self.weight, self.bias)  # a bias only once a BN is folded in
 
 
 class MBConv(nn.Module):
