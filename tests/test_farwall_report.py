@@ -112,3 +112,32 @@ def test_summary_line_prints_the_safe_policy(farwall):
     assert line.count("|") == 16 and line.rstrip(" |").endswith("0.2 / 5")
     res["test"]["far"]["safe_policy"], res["test"]["far"]["safe_fallback"] = {"mode": "initial"}, "merge nothing"
     assert "merge nothing (fallback)" in farwall._summary_line("v", res, "far")
+
+
+def test_real_recipe_report_checks_each_target_and_the_held_out_rooms(farwall):
+    ini = [0.1] * 4 + [0.5, 0.6, 0.8, 1.0, 1.2, 2.0]
+    mer = [0.1, 0.1, 0.1, 0.2] + [0.4, 0.5, 0.9, 0.9, 1.0, 1.5]  # paper: worse in bins 4 and 7
+    safe = [0.1] * 4 + [0.25, 0.3, 0.4, 0.5, 0.6, 1.0]  # exactly half the initial stage's far error
+    by_seed = {}
+    for s, (zi, zs) in enumerate(((0.50, 0.53), (0.60, 0.61))):
+        res = _result3(ini, mer, mer, safe)
+        res["what"] = "ours: combo_val on real appearance"
+        z = {k: _row([0.3] * 10, iou) for k, iou in (("initial", zi), ("refine", zi), ("merged_paper", zi),
+                                                      ("merged_safe", zs), ("merged_train_rooms", zi))}
+        z.update({"safe_policy": {"u_threshold": 0.2, "distance_threshold": 4.0}, "n_panoramas": 12,
+                  "train_rooms_policy": {"u_threshold": 0.5, "distance_threshold": 3.0}})
+        res["test"]["zind"] = z
+        by_seed[s] = res
+    farwall.configure(0, recipe="real")
+    try:
+        text = farwall.real_report(by_seed)
+    finally:
+        farwall.configure(0)
+    lines = text.splitlines()
+    far = next(ln for ln in lines if ln.startswith("| merged / initial, 5–10 m") and "safe" in ln)
+    assert "| 0.50 ± 0.00 | ≤ 0.55 |" in far  # (0.25+...+1.0) / (0.5+...+2.0) = 3.05 / 6.1
+    paper_worse = next(ln for ln in lines if ln.startswith("| bins 5–10 m") and "paper" in ln)
+    assert "s0: 1; s1: 1" in paper_worse  # bin 7 only (bin 4 is near)
+    held = next(ln for ln in lines if "held-out real ZInD rooms (12 panoramas)" in ln and "own policy" in ln)
+    assert "+2.0 ± 1.4 points" in held  # +3 and +1 points
+    assert "--recipe real --seed 0,1 --only combo_real" in text and "s1: safe 0.2 / 4" in text
