@@ -15,6 +15,12 @@ tries ``torch.compile`` on CUDA and keeps it (``compile_kept``) where it trains 
 
 Without CUDA (and without ``--tiny``) every GPU record is written with value ``null`` and
 ``"status": "not measured (no CUDA device)"``: nothing is estimated.
+
+Several GPUs (``--replicas N``, default every visible GPU): the same recipe trained by
+``u2rle.train.train`` with ``replicas: 1`` and ``replicas: N`` (DDP, NCCL, one GPU a
+replica, SyncBatchNorm), the same global batch, two epochs of ``--replica-steps`` steps; the
+last epoch's training loop is timed. Records ``gpu_train_replicas_samples_per_s/{1,N}`` and
+``gpu_train_replicas_speedup/N``; "not measured" with fewer than two GPUs.
 """
 
 from __future__ import annotations
@@ -183,6 +189,41 @@ def measure(args) -> list[dict[str, Any]]:
     return [record(n + suffix, v, u, conf, status="measured") for n, v, u in zip(NAMES, values, UNITS, strict=True)]
 
 
+def measure_replicas(args) -> list[dict[str, Any]]:
+    """Several GPUs: one stage trained with 1 and N replicas, same global batch (see the docstring)."""
+    import tempfile
+
+    import torch
+
+    from u2rle.train import train
+
+    n_gpu = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    n = args.replicas or n_gpu
+    names = ("gpu_train_replicas_samples_per_s/1", f"gpu_train_replicas_samples_per_s/{max(n, 2)}",
+             f"gpu_train_replicas_speedup/{max(n, 2)}")
+    if args.tiny or n < 2 or n_gpu < n:
+        why = f"not measured ({n_gpu} CUDA device{'s' if n_gpu != 1 else ''}; needs {max(n, 2)})"
+        return [record(x, None, u, {"status": why}, status="not measured")
+                for x, u in zip(names, ("samples/s", "samples/s", "x"), strict=True)]
+    base = _config(args)
+    batch = base.optim.batch_size - base.optim.batch_size % n  # a multiple of N: the global batch
+    n_train = batch * args.replica_steps
+    base = dataclasses.replace(base, data=f"synthetic:n={n_train},seed=0,val_size=1,test_size=1", device="cuda",
+                               max_val_samples=1, optim=dataclasses.replace(base.optim, batch_size=batch, epochs=2))
+    rates = {}
+    with tempfile.TemporaryDirectory(prefix="u2rle-gpu-replicas-") as tmp:
+        for k in (1, n):
+            res = train(dataclasses.replace(base, replicas=k), Path(tmp) / f"r{k}", progress=False)
+            rates[k] = n_train / res.history[-1]["time/train_s"]
+    conf = {"devices": [torch.cuda.get_device_name(i) for i in range(n)], "backbone": base.model.backbone,
+            "compression": base.model.compression, "input": f"{base.width // 2}x{base.width}", "global_batch": batch,
+            "precision": base.precision, "channels_last": base.channels_last, "backend": "nccl",
+            "batch_norm": "SyncBatchNorm", "timed": "last epoch's training loop", "train_samples": n_train}
+    return [record(names[0], rates[1], "samples/s", {**conf, "replicas": 1}, status="measured"),
+            record(names[1], rates[n], "samples/s", {**conf, "replicas": n}, status="measured"),
+            record(names[2], rates[n] / rates[1], "x", {**conf, "replicas": n}, status="measured")]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tiny", action="store_true", help="ResNet-18 at 64x128, batch 2, on the CPU (a smoke run)")
@@ -196,9 +237,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="auto: try torch.compile on CUDA and keep it where it trains faster")
     ap.add_argument("--infer-batch", type=int, default=32)
     ap.add_argument("--infer-iters", type=int, default=10)
+    ap.add_argument("--replicas", type=int, default=0, help="data-parallel GPUs for the multi-GPU case "
+                    "(default: every visible GPU; fewer than 2: not measured)")
+    ap.add_argument("--replica-steps", type=int, default=20, help="training steps an epoch in the multi-GPU case")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
-    emit(measure(args), args.out)
+    emit(measure(args) + measure_replicas(args), args.out)
     return 0
 
 
