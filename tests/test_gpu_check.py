@@ -30,7 +30,12 @@ def test_tiny_run_on_the_cpu_measures_every_quantity(gpu_check, tmp_path):
     import json
 
     recs = {r["name"]: r for r in json.loads(out.read_text())}
+    multi = {n: recs.pop(n) for n in list(recs) if n.startswith("gpu_train_replicas_")}
     assert set(recs) == {f"{n}/tiny-cpu" for n in gpu_check.NAMES}
+    # the multi-GPU case never runs in a smoke run, and says so rather than estimating
+    assert set(multi) == {"gpu_train_replicas_samples_per_s/1", "gpu_train_replicas_samples_per_s/2",
+                          "gpu_train_replicas_speedup/2"}
+    assert all(r["value"] is None and r["status"] == "not measured" for r in multi.values())
     for name, rec in recs.items():
         assert rec["status"] == "measured" and math.isfinite(rec["value"]), name
     assert recs["gpu_train_samples_per_s/tiny-cpu"]["value"] > 0
@@ -51,3 +56,5 @@ def test_without_cuda_the_gpu_numbers_stay_not_measured(gpu_check, tmp_path):
     assert [r["name"] for r in recs] == list(gpu_check.NAMES)
     assert all(r["value"] is None and r["status"] == "not measured" for r in recs)
     assert "no CUDA device" in recs[0]["config"]["status"]
+    multi = gpu_check.measure_replicas(argparse.Namespace(tiny=False, replicas=0))
+    assert all(r["value"] is None for r in multi) and "0 CUDA devices; needs 2" in multi[0]["config"]["status"]
