@@ -85,6 +85,8 @@ HEADLINES = [
     ("gpu_loader_samples_per_s", "GPU: data loader samples/s (configured workers)", "{:.0f} /s"),
     ("gpu_peak_memory_gb", "GPU: peak memory in training", "{:.1f} GB"),
     ("gpu_two_stage_infer_panos_per_s", "GPU: two-stage inference panoramas/s (target ≥ 200)", "{:.0f} /s"),
+    ("gpu_train_replicas_speedup/2", "GPU: data-parallel training, 2 NCCL replicas / 1, same global batch",
+     "{:.2f}×"),
 ]
 
 BACKBONES = {"resnet18": "ResNet-18", "resnet34": "ResNet-34", "resnet50": "ResNet-50"}
