@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import record
 
 from u2rle.merge import DEFAULT_D_GRID, DEFAULT_U_GRID, PolicyScorer, search_policy
 from u2rle.predictions import synthetic_prediction_set
@@ -82,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
             "python": platform.python_version(),
             "numpy": np.__version__,
         }
-        rec = {"name": name, "value": round(n_policies / total_s, 1), "unit": "policies/s", "config": config}
+        rec = record(name, round(n_policies / total_s, 1), "policies/s", config)  # with env: commit, CPU, load
         records.append(rec)
         print(
             f"{name}: {rec['value']:.1f} policies/s ({n_policies} policies in {total_s:.3f} s end to end; "

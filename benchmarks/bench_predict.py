@@ -122,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
+    from u2rle.model import ModelConfig, build_model, count_parameters
     from u2rle.model.fuse import FusedConv2d
     from u2rle.predict import Predictor, collect_images, predict_files
     from u2rle.runtime import bf16_support, resolve_device
@@ -158,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
         warm.mkdir()
         (warm / chunks[0][0].name).symlink_to(chunks[0][0].resolve())
         ckpts = {m: _checkpoints(tmp, args.width, m) for m in models}
+        params_m = {m: round(count_parameters(build_model(ModelConfig(stage="initial", **MODELS[m][1]))) / 1e6, 2)
+                    for m in models}
         for prec in run_precisions:
             predictors = {m: Predictor(ckpts[m]["initial"], ckpts[m]["refine"], precision=prec, channels_last=None,
                                        always_refine=True) for m in models}
@@ -205,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
                             runs=times["raw"]) for s_ in names]
             for m, pred in predictors.items():
                 cfg = {**common, **MODELS[m][1],
-                       "params_m": round(sum(p.numel() for p in pred.initial.parameters()) / 1e6, 2),
+                       "params_m": params_m[m],  # as built and trained (folding merges the batch norms)
                        "u2rle": {"model": f"{MODELS[m][0]}, both stages on every panorama (always_refine)",
                                  "input": f"{args.width // 2}x{args.width}", "precision": pred.precision,
                                  "channels_last": pred.channels_last,

@@ -27,6 +27,7 @@ from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from common import environment  # noqa: E402
 
 
 def main() -> None:
@@ -103,6 +104,7 @@ def main() -> None:
             "processor": platform.processor() or platform.platform(),
         },
     }
+    record["env"] = environment()  # commit, CPU and flags, torch, threads, load
     text = json.dumps(record)
     print(text)
     if args.out is not None:
