@@ -113,7 +113,7 @@ def _context(rec: dict[str, Any], recs: dict[str, dict[str, Any]]) -> dict[str, 
     env = rec.get("env") or {}
     ctx: dict[str, Any] = {k: v for k, v in cfg.items() if isinstance(v, (str, int, float))}
     ctx["input"] = str(cfg.get("input", "?input")).replace("x", "×")
-    ctx["model"] = _model_name(cfg) or cfg.get("model", "?model")
+    ctx["model"] = _model_name(cfg) or cfg.get("model") or BACKBONES.get(cfg.get("backbone"), "?model")
     ctx["precision"] = cfg.get("precision", "?precision")
     load = cfg.get("load_avg_1m", env.get("loadavg_1m"))
     ctx["load"] = f"{load:.1f}" if isinstance(load, (int, float)) else "?"
