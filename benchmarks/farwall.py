@@ -621,6 +621,17 @@ def profiles_overview(summary: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _bin_table(set_name: str, rows: dict[str, Any]) -> list[str]:
+    """One test set's rows over seeds: mean ± std of every depth bin and the 2D IoU."""
+    lines = [f"{set_name} test set (mean depth error, m, by ground-truth depth bin; 2D IoU %):", "",
+             "| Model | " + " | ".join(str(k) for k in range(1, N_DEPTH_BINS + 1)) + " | 2D IoU (%) |",
+             "|---|" + "---:|" * (N_DEPTH_BINS + 1)]
+    for r, label in [(r, label) for r, label in ROWS if r in rows]:
+        lines.append(f"| {label} | " + " | ".join(_pm(v, ".2f") for v in rows[r]["bins"])
+                     + f" | {_pm(rows[r]['iou2d'], '.1f', 100)} |")
+    return lines
+
+
 def seed_report(by_variant: dict[str, dict[int, dict[str, Any]]],
                 names: tuple[str, ...] = SEED_VARIANTS) -> tuple[str, dict[str, Any]]:
     """The seed study's tables (Markdown: an overview of ``SEED_VARIANTS``, then the full
@@ -644,12 +655,7 @@ def seed_report(by_variant: dict[str, dict[int, dict[str, Any]]],
                   f"--only {name}`.", ""]
         for set_name in [s for s in EVAL_SETS if s in sm]:
             rows = sm[set_name]["rows"]
-            lines += [f"{set_name} test set (mean depth error, m, by ground-truth depth bin; 2D IoU %):", "",
-                      "| Model | " + " | ".join(str(k) for k in range(1, N_DEPTH_BINS + 1)) + " | 2D IoU (%) |",
-                      "|---|" + "---:|" * (N_DEPTH_BINS + 1)]
-            for r, label in [(r, label) for r, label in ROWS if r in rows]:
-                lines.append(f"| {label} | " + " | ".join(_pm(v, ".2f") for v in rows[r]["bins"])
-                             + f" | {_pm(rows[r]['iou2d'], '.1f', 100)} |")
+            lines += _bin_table(set_name, rows)
             if set_name == "far":
                 lines += paper_zind_rows()
             c = sm[set_name]["checks"]
@@ -799,14 +805,7 @@ def real_report(by_seed: dict[int, dict[str, Any]], variant: str = "combo_real")
                          f"panoramas) | {dict(ZIND_ROWS)[r]} | {m:+.1f} ± {sd:.1f} points | ≥ +1 |")
     lines.append("")
     for set_name in ("far_real", "far", "default"):
-        rows = sm[set_name]["rows"]
-        lines += [f"{set_name} test set (mean depth error, m, by ground-truth depth bin; 2D IoU %):", "",
-                  "| Model | " + " | ".join(str(k) for k in range(1, N_DEPTH_BINS + 1)) + " | 2D IoU (%) |",
-                  "|---|" + "---:|" * (N_DEPTH_BINS + 1)]
-        for r, label in [(r, label) for r, label in ROWS if r in rows]:
-            lines.append(f"| {label} | " + " | ".join(_pm(v, ".2f") for v in rows[r]["bins"])
-                         + f" | {_pm(rows[r]['iou2d'], '.1f', 100)} |")
-        lines.append("")
+        lines += [*_bin_table(set_name, sm[set_name]["rows"]), ""]
     if zind:
         lines += [f"Held-out real ZInD rooms (the protocol of [results.md](results.md): room 06, "
                   f"{zind[0]['n_panoramas']} panoramas; depth error by bin, m; 2D IoU %):", "",
