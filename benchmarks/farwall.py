@@ -47,7 +47,7 @@ from u2rle.config import load_config, to_dict  # noqa: E402
 from u2rle.data import open_spec  # noqa: E402
 from u2rle.evaluate import cached_predictions  # noqa: E402
 from u2rle.inference import evaluate_model  # noqa: E402
-from u2rle.merge import MergePolicy, search_policy  # noqa: E402
+from u2rle.merge import DEFAULT_W_GRID, MergePolicy, search_policy  # noqa: E402
 from u2rle.metrics import N_DEPTH_BINS, depth_bin_labels, evaluate_predictions, floor_depth_m  # noqa: E402
 from u2rle.objectives import OBJECTIVES  # noqa: E402
 from u2rle.selection import search_merge_policy  # noqa: E402
@@ -266,6 +266,8 @@ def evaluate_run(refine_ckpt: Path) -> dict[str, Any]:
         paper = MergePolicy()
         search = search_policy(val, objective="depth_err_mean")
         safe = search_merge_policy(val, SAFE_OBJECTIVE)  # the safe selection, on the same validation split
+        # the same selection with the blend weight searched too (MergePolicy.refine_weight)
+        blend = search_merge_policy(val, SAFE_OBJECTIVE, refine_weights=DEFAULT_W_GRID)
         rows = evaluate_predictions(test, paper)
         searched = evaluate_predictions(test, search.policy)["merged"]
         val_rows = evaluate_predictions(val, paper)
@@ -275,13 +277,17 @@ def evaluate_run(refine_ckpt: Path) -> dict[str, Any]:
             "merged_safe": _short(evaluate_predictions(test, safe.policy)["merged"]),
             "searched_policy": search.policy.to_dict(), "searched_on": "val",
             "safe_policy": safe.policy.to_dict(), "safe_fallback": safe.info.get("fallback"),
+            "merged_blend": _short(evaluate_predictions(test, blend.policy)["merged"]),
+            "blend_policy": blend.policy.to_dict(), "blend_fallback": blend.info.get("fallback"),
             "val": {"initial": _short(val_rows["initial"]), "refine": _short(val_rows["refine"])},
         }
-    out["zind"] = evaluate_real_rooms(refine_ckpt, MergePolicy.from_dict(out["far_real"]["safe_policy"]))
+    out["zind"] = evaluate_real_rooms(refine_ckpt, MergePolicy.from_dict(out["far_real"]["safe_policy"]),
+                                      MergePolicy.from_dict(out["far_real"]["blend_policy"]))
     return out
 
 
-def evaluate_real_rooms(refine_ckpt: Path, far_real_safe: MergePolicy) -> dict[str, Any]:
+def evaluate_real_rooms(refine_ckpt: Path, far_real_safe: MergePolicy,
+                        far_real_blend: MergePolicy | None = None) -> dict[str, Any]:
     """Both stages and three merges on the held-out real rooms (the ZInD sample's test split)."""
     cache = OUT / "cache"
     test = cached_predictions(INITIAL_CKPT, refine_ckpt, ZIND_SET, "test", cache, batch_size=16, device="cpu")
@@ -293,6 +299,9 @@ def evaluate_real_rooms(refine_ckpt: Path, far_real_safe: MergePolicy) -> dict[s
             "merged_paper": _short(rows["merged"]),
             "merged_safe": _short(evaluate_predictions(test, far_real_safe)["merged"]),
             "merged_train_rooms": _short(evaluate_predictions(test, on_train)["merged"]),
+            **({} if far_real_blend is None else {
+                "merged_blend": _short(evaluate_predictions(test, far_real_blend)["merged"]),
+                "blend_policy": far_real_blend.to_dict()}),
             "safe_policy": far_real_safe.to_dict(), "train_rooms_policy": on_train.to_dict(),
             "n_panoramas": int(test.valid.shape[0])}
 
@@ -358,6 +367,21 @@ def run_variant(name: str) -> dict[str, Any]:
     return res
 
 
+def reevaluate(name: str) -> None:
+    """Score a finished variant again (its checkpoint, the prediction caches): the merge rows
+    as the code now builds them, everything else of the result kept."""
+    path = OUT / "results" / f"{name}.json"
+    if not path.is_file():
+        log.info("%s: no result to score again (%s)", name, path)
+        return
+    res = json.loads(path.read_text())
+    res["test"] = evaluate_run(OUT / "refine" / name / "best.pt")
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(res, indent=1))
+    os.replace(tmp, path)
+    log.info("%s: scored again, %s", name, path)
+
+
 def ensure_initial() -> None:
     if not (OUT / "stages" / "initial" / "DONE").is_file():
         train_stage("initial", INITIAL, OUT / "stages" / "initial")
@@ -412,8 +436,9 @@ def _policy_text(policy: dict[str, Any], fallback: str | None = None) -> str:
     """``u / d`` in metres, or what a fallback policy is."""
     if policy.get("mode") == "initial":
         return "merge nothing" + (" (fallback)" if fallback else "")
-    return f"{policy['u_threshold']:g} / {policy['distance_threshold']:g}" + (f" ({fallback} fallback)"
-                                                                              if fallback else "")
+    w = float(policy.get("refine_weight", 1.0))
+    return (f"{policy['u_threshold']:g} / {policy['distance_threshold']:g}" + (f", w {w:g}" if w < 1 else "")
+            + (f" ({fallback} fallback)" if fallback else ""))
 
 
 def selection_rule() -> str:
@@ -530,8 +555,9 @@ def _pm(values: list[float], fmt: str = ".3f", scale: float = 1.0) -> str:
 
 ROWS = (("initial", "Initial stage"), ("refine", "Refinement stage"),
         ("merged_paper", "Merged, paper 0.2 m / 5 m"), ("merged_searched", "Merged, searched on val"),
-        ("merged_safe", "Merged, safe selection on val"))
-MERGED = ("merged_paper", "merged_searched", "merged_safe")
+        ("merged_safe", "Merged, safe selection on val"),
+        ("merged_blend", "Merged, safe selection on val, blend weight searched"))
+MERGED = ("merged_paper", "merged_searched", "merged_safe", "merged_blend")
 
 
 def seed_summary(by_seed: dict[int, dict[str, Any]]) -> dict[str, Any]:
@@ -766,6 +792,7 @@ def sweep_report(sweep_dir: Path) -> str:
 ZIND_ROWS = (("initial", "Initial stage"), ("refine", "Refinement stage"),
              ("merged_paper", "Merged, paper 0.2 m / 5 m"),
              ("merged_safe", "Merged, the recipe's own policy (safe selection on far_real validation)"),
+             ("merged_blend", "Merged, the same selection with the blend weight searched"),
              ("merged_train_rooms", "Merged, policy searched on the training rooms' panoramas (2D IoU)"))
 
 
@@ -784,7 +811,7 @@ def real_report(by_seed: dict[int, dict[str, Any]], variant: str = "combo_real")
     far_r, near_r = sm["far_real"]["checks"], [sm[k]["checks"] for k in ("far", "far_real", "default")]
     zind = [by_seed[s]["test"]["zind"] for s in seeds if "zind" in by_seed[s]["test"]]
     lines += ["| target (issue) | merge | measured | target |", "|---|---|---:|---:|"]
-    for r in ("merged_paper", "merged_safe"):
+    for r in [r for r in ("merged_paper", "merged_safe", "merged_blend") if r in far_r]:
         c = far_r[r]
         lines.append(f"| merged / initial, 5–10 m, far profile with real appearance | {dict(ROWS)[r]} | "
                      f"{c['far_ratio'][0]:.2f} ± {c['far_ratio'][1]:.2f} | ≤ 0.55 |")
@@ -799,7 +826,8 @@ def real_report(by_seed: dict[int, dict[str, Any]], variant: str = "combo_real")
         lines.append(f"| merged far-profile 2D IoU, real appearance | {dict(ROWS)[r]} | {_pm(iou, '.1f', 100)} % | "
                      "≥ 88 % |")
     if zind:
-        for r in ("merged_safe", "merged_paper", "merged_train_rooms"):
+        for r in [r for r in ("merged_safe", "merged_blend", "merged_paper", "merged_train_rooms")
+                  if all(r in z for z in zind)]:
             m, sd = _stats([100 * (z[r]["iou2d"] - z["initial"]["iou2d"]) for z in zind])
             lines.append(f"| merged minus initial 2D IoU, held-out real ZInD rooms ({zind[0]['n_panoramas']} "
                          f"panoramas) | {dict(ZIND_ROWS)[r]} | {m:+.1f} ± {sd:.1f} points | ≥ +1 |")
@@ -810,12 +838,14 @@ def real_report(by_seed: dict[int, dict[str, Any]], variant: str = "combo_real")
         lines += [f"Held-out real ZInD rooms (the protocol of [results.md](results.md): room 06, "
                   f"{zind[0]['n_panoramas']} panoramas; depth error by bin, m; 2D IoU %):", "",
                   "| Model | 1 | 2 | 3 | 4 | 5 | 2D IoU (%) |", "|---|---:|---:|---:|---:|---:|---:|"]
-        for r, label in ZIND_ROWS:
+        for r, label in [(r, label) for r, label in ZIND_ROWS if all(r in z for z in zind)]:
             bins = [[z[r].get(f"depth_err_{k}m", math.nan) for z in zind] for k in range(1, 6)]
             lines.append(f"| {label} | " + " | ".join(_pm(b, ".2f") for b in bins)
                          + f" | {_pm([z[r]['iou2d'] for z in zind], '.1f', 100)} |")
-        pol = "; ".join(f"s{s}: safe {_policy_text(z['safe_policy'])}, training rooms "
-                        f"{_policy_text(z['train_rooms_policy'])}" for s, z in zip(seeds, zind, strict=True))
+        pol = "; ".join(f"s{s}: safe {_policy_text(z['safe_policy'])}"
+                        + (f", blended {_policy_text(z['blend_policy'])}" if "blend_policy" in z else "")
+                        + f", training rooms {_policy_text(z['train_rooms_policy'])}"
+                        for s, z in zip(seeds, zind, strict=True))
         lines += ["", f"Policies (u / d): {pol}.", ""]
     return "\n".join(lines)
 
@@ -883,6 +913,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--results-doc", type=Path, default=ROOT / "docs" / "results.md",
                     help="where the seed study's table goes (between its markers)")
     ap.add_argument("--distribution", action="store_true", help="also count training columns per bin")
+    ap.add_argument("--reevaluate", action="store_true",
+                    help="score finished variants again from their checkpoints and prediction caches (new merge "
+                    "rows; no training)")
     args = ap.parse_args(argv)
     if args.report:
         write_report(args.doc, args.results_doc)
@@ -901,7 +934,10 @@ def main(argv: list[str] | None = None) -> None:
         if args.distribution:
             distributions()
         for name in names:
-            run_variant(name)
+            if args.reevaluate:
+                reevaluate(name)
+            else:
+                run_variant(name)
     write_report(args.doc, args.results_doc)
 
 

@@ -31,6 +31,7 @@ from pathlib import Path
 from u2rle.merge import (
     DEFAULT_D_GRID,
     DEFAULT_U_GRID,
+    DEFAULT_W_GRID,
     SEARCH_MODES,
     MergePolicy,
     PolicyScorer,
@@ -116,6 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--objective", choices=policy_objectives(), default="depth_err_mean")
     ap.add_argument("--method", choices=("grid", "optuna"), default="grid")
     ap.add_argument("--mode", choices=SEARCH_MODES, default="u2rle")
+    ap.add_argument("--refine-weights", default="1",
+                    help="comma-separated blend weights searched with the thresholds (grid method; 1: the paper's "
+                    "switch, 'all': 0, 0.1, ..., 1)")
     ap.add_argument("--n-trials", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("runs/merge_search"))
@@ -134,8 +138,17 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.method == "optuna" and args.objective not in merge_objectives():
         ap.error(f"--method optuna searches {', '.join(merge_objectives())}; use --method grid for {args.objective}")
+    try:
+        weights = DEFAULT_W_GRID.tolist() if args.refine_weights == "all" else [
+            float(w) for w in args.refine_weights.split(",")]
+    except ValueError:
+        ap.error(f"--refine-weights: numbers in [0, 1] separated by commas, or 'all'; got {args.refine_weights!r}")
+    if any(not 0.0 <= w <= 1.0 for w in weights):
+        ap.error(f"--refine-weights must be in [0, 1], got {args.refine_weights!r}")
+    if args.method == "optuna" and weights != [1.0]:
+        ap.error("--refine-weights is searched by --method grid only")
     if args.method == "grid":
-        result = search_merge_policy(pset, args.objective, mode=args.mode)
+        result = search_merge_policy(pset, args.objective, mode=args.mode, refine_weights=weights)
     else:
         result = optuna_search_policy(
             pset, args.objective, n_trials=args.n_trials, seed=args.seed, mode=args.mode

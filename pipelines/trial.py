@@ -17,7 +17,7 @@ Metric names (stable, also in MLflow): per epoch ``initial/train/loss``,
 ``val/area_err_pct``, ``val/sigma_coverage`` ... for the merged model, the same under
 ``val_initial/`` and ``val_refine/`` for each stage and ``val_paper/`` for the merge with
 the paper's fixed 0.2 m / 5 m policy, and ``merge/u_threshold``,
-``merge/distance_threshold``, ``merge/merged_frac``; ``calib/sigma_scale`` and
+``merge/distance_threshold``, ``merge/refine_weight``, ``merge/merged_frac``; ``calib/sigma_scale`` and
 ``calib/coverage_68[_raw]``, ``calib/coverage_95[_raw]`` (the sigma's calibration on the
 validation rooms, :mod:`u2rle.calibration`, also in ``calibration.json`` and ``result.json``,
 and so in the packaged model).
@@ -57,6 +57,7 @@ from u2rle.evaluate import cached_predictions, write_report
 from u2rle.merge import (
     DEFAULT_DISTANCE_THRESHOLD_M,
     DEFAULT_U_THRESHOLD_M,
+    DEFAULT_W_GRID,
     MERGE_HEADS,
     MERGE_MODES,
     SEARCH_MODES,
@@ -86,6 +87,10 @@ class MergeSection:
     fixed. ``mode``: ``u2rle`` (both conditions), or the baselines ``distance``,
     ``uncertainty``, ``initial``, ``refine``. ``heads``: what a merged column takes from
     the refinement stage (``floor``, the paper, or ``floor+ceil+depth``).
+    ``refine_weight``: the blend of a merged column (:class:`u2rle.merge.MergePolicy`):
+    ``1`` takes the refinement stage's boundary (the paper), a number in ``[0, 1)`` blends
+    the two stages' wall distances, ``None`` searches it over ``w_grid`` (default
+    :data:`u2rle.merge.DEFAULT_W_GRID`) with the thresholds.
     ``select_refine``: how the refinement stage's ``best.pt`` is chosen: ``merged`` (on
     this merge's validation objective with this trial's initial stage) or ``stage`` (on
     the stage's own ``select_metric``, by default its far-wall error; the stage is then
@@ -100,6 +105,8 @@ class MergeSection:
     d_grid: tuple[float, ...] | None = None
     heads: str = "floor"
     select_refine: str = "merged"
+    refine_weight: float | None = 1.0
+    w_grid: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         get_objective(self.objective, "merge.objective", allowed=policy_objectives())
@@ -109,6 +116,18 @@ class MergeSection:
             raise ValueError(f"merge.heads must be one of {MERGE_HEADS}, got {self.heads!r}")
         if self.select_refine not in ("merged", "stage"):
             raise ValueError(f"merge.select_refine must be 'merged' or 'stage', got {self.select_refine!r}")
+        for w in self.refine_weights:
+            if not 0.0 <= w <= 1.0:
+                raise ValueError(f"merge.refine_weight / merge.w_grid must be in [0, 1], got {w}")
+        if self.heads != "floor" and min(self.refine_weights) < 1.0:
+            raise ValueError("merge.refine_weight < 1 blends floor boundaries only: merge.heads must be 'floor'")
+
+    @property
+    def refine_weights(self) -> tuple[float, ...]:
+        """The blends the search may choose: the fixed weight, or ``w_grid``."""
+        if self.refine_weight is not None:
+            return (float(self.refine_weight),)
+        return tuple(float(w) for w in (DEFAULT_W_GRID if self.w_grid is None else self.w_grid))
 
     @property
     def objective_spec(self) -> Objective:
@@ -249,11 +268,13 @@ def choose_policy(pset, m: MergeSection) -> tuple[MergePolicy, Any, dict[str, An
         # one search for every objective (a constrained one marks infeasible cells, falls back safely)
         search = search_merge_policy(pset, objective=objective.name, u_grid=m.u_grid, d_grid=m.d_grid,
                                      mode=m.mode, fixed_u=m.u_threshold, fixed_d=m.distance_threshold,
-                                     heads=m.heads)
+                                     heads=m.heads, refine_weights=m.refine_weights)
         record = search.merge_search_dict()
         record.update(rule=objective.rule(), fallback=search.info.get("fallback"))
+        if "weights" in search.info:  # each blend's best score (the table is the chosen blend's)
+            record["refine_weights"] = search.info["weights"]
         return search.policy, search, record
-    policy = MergePolicy(mode=m.mode, heads=m.heads)
+    policy = MergePolicy(mode=m.mode, heads=m.heads, refine_weight=1.0 if m.refine_weight is None else m.refine_weight)
     score = policy_value(pset, policy, objective.name)
     record = {"objective": objective.name, "higher_is_better": objective.higher_is_better, "mode": m.mode,
               "split": "val", "u_grid": None, "d_grid": None, "scores": None,
@@ -317,7 +338,8 @@ def run_trial(
             init_val = init_val.subset(np.arange(cfg_init.max_val_samples))
         # thresholds searched jointly here: the checkpoint is a property of the stage, shared
         # by every trial that differs only in the thresholds it fixes (the merge search is cheap)
-        selector = MergedSelector(init_val, objective.name, m.mode, m.u_grid, m.d_grid, initial_key=init.key)
+        selector = MergedSelector(init_val, objective.name, m.mode, m.u_grid, m.d_grid, initial_key=init.key,
+                                  refine_weights=None if m.refine_weights == (1.0,) else m.refine_weights)
     ref = cache.get_or_train(cfg_ref, _stage_reporter("refine", report), progress, selector=selector)
     if config.inject_failure == "merge":
         raise InjectedFailure("inject_failure=merge: failing before the merge, as asked")
@@ -357,6 +379,7 @@ def run_trial(
     metrics.update(_flat("val_paper/", rows["merged_paper"]))
     metrics["merge/u_threshold"] = float(policy.u_threshold)
     metrics["merge/distance_threshold"] = float(policy.distance_threshold)
+    metrics["merge/refine_weight"] = float(policy.refine_weight)
     metrics["merge/searched_score"] = float(record["chosen"]["score"])
     metrics["cache/initial_trained"] = float(init.trained_here)
     metrics["cache/refine_trained"] = float(ref.trained_here)

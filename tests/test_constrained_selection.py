@@ -126,6 +126,61 @@ def test_fixed_thresholds_fall_back_only_when_infeasible(trap, fixed_u, fixed_d)
     assert math.isfinite(res.score)
 
 
+@pytest.mark.parametrize("weights", [(0.0, 0.5, 1.0), (0.3, 0.7)])
+def test_blend_weight_search_is_the_best_feasible_policy_over_every_weight(trap, weights):
+    res = search_merge_policy(trap, SAFE, U_GRID, D_GRID, refine_weights=weights)
+    best = (math.inf, None)
+    for w in weights:
+        for u in U_GRID:
+            for d in D_GRID:
+                rows = add_constrained_values(evaluate_predictions(trap, MergePolicy(u, d, refine_weight=w)))
+                v = rows["merged"][SAFE]  # +inf where a near bin loses more than 1 %
+                if v < best[0] - 1e-12:
+                    best = (v, w)
+    assert math.isfinite(best[0]) and _close(res.score, best[0]) and res.policy.refine_weight == best[1]
+    assert sorted(float(k) for k in res.info["weights"]) == sorted(weights)
+    rows = add_constrained_values(evaluate_predictions(trap, res.policy))
+    assert _close(rows["merged"][SAFE], res.score)
+
+
+def test_blend_cancels_opposite_misses():
+    """Far walls: the initial stage 1 m short, the refinement 1 m long; a half blend is exact
+    there, and the search over weights finds it (near walls: both stages agree)."""
+    p = synthetic_prediction_set(n=6, width=64, seed=3)
+    h = p.camera_height_m[:, None]
+    gt = p.gt_depth_m
+    far = gt >= 5.0
+    assert far.sum() > 30
+    d_init = np.where(far, gt - 1.0, gt * 1.02)
+    d_ref = np.where(far, gt + 1.0, gt * 1.02)
+    pset = dataclasses.replace(p, init_floor_lat=geometry.depth_to_floor_lat(d_init, h),
+                               ref_floor_lat=geometry.depth_to_floor_lat(d_ref, h),
+                               init_sigma_lat=np.full_like(p.init_floor_lat, 0.05))
+    switch = search_merge_policy(pset, SAFE, U_GRID, D_GRID)
+    blend = search_merge_policy(pset, SAFE, U_GRID, D_GRID, refine_weights=[0.0, 0.25, 0.5, 0.75, 1.0])
+    assert switch.policy.refine_weight == 1.0 and switch.score == pytest.approx(1.0, rel=1e-9)
+    assert blend.policy.refine_weight == 0.5 and blend.score == pytest.approx(0.0, abs=1e-9)
+    assert blend.info["weights"]["0.25"]["score"] == pytest.approx(0.5, rel=1e-9)
+
+
+def test_a_trial_searches_the_blend_weight_when_it_is_not_fixed():
+    from pipelines.trial import MergeSection, choose_policy
+
+    pset = synthetic_prediction_set(n=6, width=64, seed=3)
+    policy, search, record = choose_policy(pset, MergeSection(objective=SAFE, refine_weight=None, u_grid=U_GRID,
+                                                              d_grid=D_GRID, w_grid=(0.0, 0.5, 1.0)))
+    want = search_merge_policy(pset, SAFE, U_GRID, D_GRID, refine_weights=[0.0, 0.5, 1.0])
+    assert policy == want.policy and _close(record["chosen"]["score"], want.score)
+    assert record["chosen"]["refine_weight"] == policy.refine_weight and set(record["refine_weights"]) == {
+        "0", "0.5", "1"}
+    fixed, _, record = choose_policy(pset, MergeSection(objective=SAFE, u_grid=U_GRID, d_grid=D_GRID))
+    assert fixed.refine_weight == 1.0 and "refine_weights" not in record  # the default: the paper's switch
+    for bad in ({"refine_weight": 1.2}, {"refine_weight": None, "w_grid": (0.5, -0.1)},
+                {"refine_weight": 0.5, "heads": "floor+ceil+depth"}):
+        with pytest.raises(ValueError, match="merge.refine_weight"):
+            MergeSection(**bad)
+
+
 def test_merge_search_on_a_set_without_far_walls_is_refused():
     p = synthetic_prediction_set(n=3, width=64, seed=0)
     near = dataclasses.replace(p, valid=p.valid & (p.gt_depth_m < 5.0))
@@ -203,6 +258,7 @@ def test_farwall_spaces_select_safely(name):
         for spec in (ref.data, cfg.stage_config("initial").data, cfg.shared["val_data"], cfg.test_data):
             assert "appearance=zind:" in spec and "appearance_split=train" in spec and "holdout=zind:" in spec
             assert "clutter=home" in spec and "camera=real" in spec
+        assert cfg.merge.refine_weight is None and cfg.merge.refine_weights[0] == 0.0  # the blend is searched
 
 
 SAFE_TRIAL = {"shared": {"data": "synthetic:n=6,seed=5,profile=far,val_size=3,test_size=3", "width": 128,

@@ -110,12 +110,20 @@ def test_merge_selects_expected_columns(mode):
 def test_policy_validation_and_round_trip():
     p = MergePolicy(0.3, 6.0, "distance")
     assert MergePolicy.from_dict(p.to_dict()) == p
-    assert MergePolicy().to_dict() == {"u_threshold": 0.2, "distance_threshold": 5.0, "mode": "u2rle", "heads": "floor"}
+    assert MergePolicy().to_dict() == {"u_threshold": 0.2, "distance_threshold": 5.0, "mode": "u2rle", "heads": "floor",
+                                       "refine_weight": 1.0}
+    # a policy recorded before blends existed reads as the paper's switch
+    assert MergePolicy.from_dict({"u_threshold": 0.2, "distance_threshold": 5.0}).refine_weight == 1.0
+    assert MergePolicy.from_dict(MergePolicy(refine_weight=0.4).to_dict()).refine_weight == 0.4
     for bad in (
         {"u_threshold": -0.1},
         {"distance_threshold": -1},
         {"mode": "best"},
         {"u_threshold": math.nan},
+        {"refine_weight": 1.5},
+        {"refine_weight": -0.1},
+        {"refine_weight": math.nan},
+        {"refine_weight": 0.5, "heads": "floor+ceil+depth"},  # a blend is of floor boundaries only
     ):
         with pytest.raises(ValueError):
             MergePolicy(**bad)
@@ -127,6 +135,39 @@ def test_policy_validation_and_round_trip():
     assert MergePolicy(mode="initial").apply(mu, None, sigma, H)[1].sum() == 0
     with pytest.raises(ValueError):
         MergePolicy().apply(mu, None, sigma, H)
+
+
+def test_blended_merge_hand_values():
+    # merged columns (d_init 6 m, 7 m, both > 5 m with U = inf) and one kept (d_init 3 m)
+    d_init, d_ref = np.array([6.0, 7.0, 3.0]), np.array([8.0, 5.0, 4.0])
+    mu, ref = _lat(d_init), _lat(d_ref)
+    sigma = _sigma_for(d_init, np.full(3, np.inf))
+    for w, want in [(0.25, [6.5, 6.5, 3.0]), (0.5, [7.0, 6.0, 3.0]), (0.0, [6.0, 7.0, 3.0])]:
+        floor, mask = MergePolicy(refine_weight=w).apply(mu, ref, sigma, H)
+        assert mask.tolist() == [True, True, False]
+        np.testing.assert_allclose(geometry.floor_lat_to_depth(floor, H), want, rtol=1e-12)
+    # w = 1 is the paper's switch, bit for bit
+    floor, _ = MergePolicy(refine_weight=1.0).apply(mu, ref, sigma, H)
+    np.testing.assert_array_equal(floor, np.where([True, True, False], ref, mu))
+    # a refinement boundary at the horizon counts as 50 m (as the metrics clip it): 0.5 * 50 + 0.5 * 6
+    floor, _ = MergePolicy(refine_weight=0.5).apply(mu[:1], np.zeros(1), sigma[:1], H)
+    assert geometry.floor_lat_to_depth(floor, H)[0] == pytest.approx(28.0, rel=1e-12)
+
+
+@pytest.mark.parametrize("objective", ["depth_err_mean", "far_depth_err", "iou2d"])
+@pytest.mark.parametrize("w", [0.0, 0.4, 0.75])
+def test_blended_search_equals_brute_force(objective, w):
+    pset = synthetic_prediction_set(n=5, width=64, seed=7)
+    ug, dg = [0.0, 0.1, 0.3, 1.0], [0.0, 3.0, 5.0, 8.0]
+    res = search_policy(pset, objective, ug, dg, refine_weight=w)
+    assert res.policy.refine_weight == w
+    for j, k in itertools.product(range(len(res.u_grid)), range(len(res.d_grid))):
+        policy = MergePolicy(float(res.u_grid[j]), float(res.d_grid[k]), refine_weight=w)
+        assert res.table[j, k] == pytest.approx(_brute_force(pset, policy, objective), rel=1e-9, abs=1e-12)
+    assert res.baselines["refine"] == pytest.approx(
+        _brute_force(pset, MergePolicy(mode="refine", refine_weight=w), objective))
+    if w == 0.0:  # merging with weight 0 keeps the initial stage's distances everywhere
+        assert res.table == pytest.approx(np.full_like(res.table, res.baselines["initial"]), rel=1e-9)
 
 
 # ---------------------------------------------------------------------------- exact wedge IoU

@@ -12,6 +12,13 @@ the horizon has infinite depth, so ``U = inf`` (never ``NaN``). A column takes t
 refinement stage's floor boundary when ``U > 0.2 m`` and the distance estimated from the
 initial stage's boundary is ``> 5 m``; otherwise it keeps the initial one.
 
+Blended merge (``refine_weight`` ``w < 1``, an extension; ``w = 1`` is the paper): a merged
+column's wall distance is ``w d_ref + (1 - w) d_init`` (both clipped at
+:data:`~u2rle.scoring.MAX_DEPTH_M`, as the metrics clip them) instead of ``d_ref``. Where
+the two stages miss a far wall in opposite directions (the initial stage short, the
+refinement stage long) the blend cancels part of both errors; the weight is chosen on
+validation like the thresholds.
+
 Policy search (no retraining): :func:`search_policy` scores a whole grid of thresholds
 at once from a :class:`~u2rle.predictions.PredictionSet`. Whether a column merges is
 monotone in both thresholds, so columns are bucketed by where their ``(U, d_init)``
@@ -49,7 +56,9 @@ __all__ = [
     "DEFAULT_DISTANCE_THRESHOLD_M",
     "DEFAULT_U_GRID",
     "DEFAULT_D_GRID",
+    "DEFAULT_W_GRID",
     "uncertainty_m",
+    "blend_floor_lat",
     "MergePolicy",
     "PolicyScorer",
     "PolicySearchResult",
@@ -65,6 +74,7 @@ SEARCH_MODES = ("u2rle", "distance", "uncertainty")
 MERGE_HEADS = ("floor", "floor+ceil+depth")
 DEFAULT_U_GRID = np.round(np.arange(0.0, 2.0 + 1e-9, 0.05), 6)  # 41 values, metres
 DEFAULT_D_GRID = np.round(np.arange(0.0, 12.0 + 1e-9, 0.25), 6)  # 49 values, metres
+DEFAULT_W_GRID = np.round(np.arange(0.0, 1.0 + 1e-9, 0.1), 6)  # 11 refinement weights of a blended merge
 
 
 def uncertainty_m(
@@ -91,6 +101,38 @@ def uncertainty_m(
         return np.where(finite, np.abs(d_far - d_mu), np.inf)
 
 
+def _check_weight(w: Any, name: str = "MergePolicy.refine_weight") -> float:
+    if isinstance(w, bool) or not isinstance(w, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a number in [0, 1], got {w!r}")
+    if not 0.0 <= float(w) <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1] (1: take the refinement stage, the paper), got {w}")
+    return float(w)
+
+
+def blend_floor_lat(
+    initial_floor_lat: np.ndarray,
+    refine_floor_lat: np.ndarray,
+    refine_weight: float,
+    camera_height_m: float | np.ndarray,
+    max_depth_m: float = MAX_DEPTH_M,
+) -> np.ndarray:
+    """Floor latitude of the blended wall distance ``w d_ref + (1 - w) d_init``.
+
+    Both distances are clipped at ``max_depth_m`` first (a boundary at or above the horizon
+    counts as that far), so the blend is finite; ``w = 1`` returns ``refine_floor_lat``
+    unchanged.
+    """
+    w = _check_weight(refine_weight, "refine_weight")
+    ref = np.asarray(refine_floor_lat, dtype=np.float64)
+    if w == 1.0:
+        return ref.copy()
+    init = np.asarray(initial_floor_lat, dtype=np.float64)
+    h = _height_like(camera_height_m, init)
+    d_init = clip_depth(geometry.floor_lat_to_depth(init, h), max_depth_m)
+    d_ref = clip_depth(geometry.floor_lat_to_depth(ref, h), max_depth_m)
+    return geometry.depth_to_floor_lat(w * d_ref + (1.0 - w) * d_init, h)
+
+
 @dataclass(frozen=True)
 class MergePolicy:
     """Which columns take the refinement stage's floor boundary.
@@ -105,12 +147,17 @@ class MergePolicy:
         heads: what a merged column takes from the refinement stage: ``"floor"`` (its
             floor boundary only, the paper) or ``"floor+ceil+depth"`` (also its ceiling
             boundary and depth-head output).
+        refine_weight: ``w`` in ``[0, 1]``: a merged column's wall distance is
+            ``w d_ref + (1 - w) d_init`` (:func:`blend_floor_lat`); ``1`` takes the
+            refinement stage's boundary (the paper). A blend is of floor boundaries only,
+            so ``w < 1`` needs ``heads="floor"``.
     """
 
     u_threshold: float = DEFAULT_U_THRESHOLD_M
     distance_threshold: float = DEFAULT_DISTANCE_THRESHOLD_M
     mode: str = "u2rle"
     heads: str = "floor"
+    refine_weight: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("u_threshold", "distance_threshold"):
@@ -124,6 +171,10 @@ class MergePolicy:
             raise ValueError(f"MergePolicy.mode must be one of {MERGE_MODES}, got {self.mode!r}")
         if self.heads not in MERGE_HEADS:
             raise ValueError(f"MergePolicy.heads must be one of {MERGE_HEADS}, got {self.heads!r}")
+        object.__setattr__(self, "refine_weight", _check_weight(self.refine_weight))
+        if self.refine_weight < 1.0 and self.heads != "floor":
+            raise ValueError(f"MergePolicy.refine_weight {self.refine_weight:g} blends floor boundaries only; "
+                             f"heads must be 'floor', got {self.heads!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -162,8 +213,9 @@ class MergePolicy:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Merge the two stages' floor boundaries, ``(W,)`` or ``(B, W)``.
 
-        Returns ``(floor_lat, merged_mask)``; ``refine_floor_lat`` may be ``None`` only in
-        mode ``"initial"``.
+        Returns ``(floor_lat, merged_mask)``: a merged column takes the refinement stage's
+        boundary, or with ``refine_weight < 1`` the blend (:func:`blend_floor_lat`);
+        ``refine_floor_lat`` may be ``None`` only in mode ``"initial"``.
         """
         init = np.asarray(initial_floor_lat, dtype=np.float64)
         if np.shape(sigma_lat) != init.shape:
@@ -176,6 +228,8 @@ class MergePolicy:
         ref = np.asarray(refine_floor_lat, dtype=np.float64)
         if ref.shape != init.shape:
             raise ValueError(f"refine_floor_lat shape {ref.shape} != initial_floor_lat shape {init.shape}")
+        if self.refine_weight < 1.0:
+            ref = blend_floor_lat(init, ref, self.refine_weight, camera_height_m)
         return np.where(mask, ref, init), mask
 
 
@@ -370,7 +424,8 @@ class PolicyScorer:
     - ``"iou2d"``: mean per-sample 2D IoU over samples with a usable GT polygon.
 
     Modes ``"distance"`` / ``"uncertainty"`` drop the other condition (its threshold is
-    then ignored).
+    then ignored). ``refine_weight`` scores blended merges (:func:`blend_floor_lat`): a
+    merged column's distance is ``w d_ref + (1 - w) d_init`` (clipped distances).
     """
 
     def __init__(
@@ -380,8 +435,10 @@ class PolicyScorer:
         mode: str = "u2rle",
         max_depth_m: float = MAX_DEPTH_M,
         far_depth_m: float = FAR_DEPTH_M,
+        refine_weight: float = 1.0,
     ) -> None:
         obj = get_objective(objective, "merge search", allowed=merge_objectives())
+        w = self.refine_weight = _check_weight(refine_weight, "refine_weight")
         if mode not in SEARCH_MODES:
             raise ValueError(f"search mode must be one of {SEARCH_MODES}, got {mode!r}")
         if pset.ref_floor_lat is None:
@@ -399,6 +456,8 @@ class PolicyScorer:
         elif mode == "uncertainty":
             d_raw = np.full_like(d_raw, np.inf)
         d_ref = clip_depth(geometry.floor_lat_to_depth(pset.ref_floor_lat, h), self.max_depth_m)
+        if w < 1.0:  # what a merged column's distance is, clipped again as the metrics clip it
+            d_ref = clip_depth(w * d_ref + (1.0 - w) * d_init, self.max_depth_m)
         self.n_samples = len(pset)
         if objective in ("depth_err_mean", "far_depth_err"):
             cols = _valid_columns(pset.gt_depth_m, pset.valid)
@@ -577,7 +636,7 @@ class PolicySearchResult:
             "scores": self.table,
             "fixed": dict(self.fixed),
             "chosen": {"u_threshold": self.policy.u_threshold, "distance_threshold": self.policy.distance_threshold,
-                       "score": self.score},
+                       "refine_weight": self.policy.refine_weight, "score": self.score},
             "baselines": self.baselines,
         })
 
@@ -667,6 +726,7 @@ def search_policy(
     fixed_u: float | None = None,
     fixed_d: float | None = None,
     heads: str = "floor",
+    refine_weight: float = 1.0,
 ) -> PolicySearchResult:
     """Grid search of the merge thresholds on cached predictions (no retraining).
 
@@ -685,6 +745,8 @@ def search_policy(
             it, and both fixed means no search. A fixed threshold that the mode ignores
             is dropped.
         heads: recorded in the chosen policy (what a merged column takes).
+        refine_weight: the blend of a merged column (:class:`MergePolicy`), fixed for
+            this search (:func:`u2rle.selection.search_merge_policy` searches it).
 
     Returns:
         :class:`PolicySearchResult` with the chosen policy (ties: smallest thresholds),
@@ -701,7 +763,7 @@ def search_policy(
         ug = np.zeros(1)
     elif mode == "uncertainty":
         dg = np.zeros(1)
-    scorer = PolicyScorer(pset, objective, mode, max_depth_m=max_depth_m)
+    scorer = PolicyScorer(pset, objective, mode, max_depth_m=max_depth_m, refine_weight=refine_weight)
     table = scorer.table(ug, dg)
     allowed = np.ones(table.shape, dtype=bool)
     if fixed_u is not None:
@@ -709,7 +771,8 @@ def search_policy(
     if fixed_d is not None:
         allowed &= (dg == float(fixed_d))[None, :]
     j, k = best_cell(table, scorer.higher_is_better, allowed)
-    policy = MergePolicy(u_threshold=float(ug[j]), distance_threshold=float(dg[k]), mode=mode, heads=heads)
+    policy = MergePolicy(u_threshold=float(ug[j]), distance_threshold=float(dg[k]), mode=mode, heads=heads,
+                         refine_weight=scorer.refine_weight)
     info = {"n_samples": scorer.n_samples, "n_columns": scorer.n_columns, "max_depth_m": max_depth_m}
     if objective == "iou2d":
         info["n_gt_unusable"] = scorer.n_failed_gt  # left out of the IoU mean, as in the evaluator

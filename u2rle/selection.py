@@ -78,24 +78,59 @@ def search_merge_policy(
     fixed_u: float | None = None,
     fixed_d: float | None = None,
     heads: str = "floor",
+    refine_weights: Sequence[float] | None = None,
 ) -> PolicySearchResult:
-    """The merge-threshold search for any ``merge.objective`` (arguments of :func:`u2rle.merge.search_policy`).
+    """The merge-policy search for any ``merge.objective`` (arguments of :func:`u2rle.merge.search_policy`).
 
     A plain objective is :func:`u2rle.merge.search_policy`'s search. A constrained one
     (e.g. ``far_depth_err_safe``) searches its base objective on the same grids and fixed
     thresholds, then keeps the feasible cells only (:func:`_constrained`): the best
     feasible cell, else a safe fallback.
 
+    ``refine_weights``: the blends searched (:class:`u2rle.merge.MergePolicy`
+    ``refine_weight``; default ``(1.0,)``, the paper's switch). Each weight is searched as
+    above and the best result over all of them is returned, ties to the larger weight;
+    ``info["weights"]`` holds each weight's best score (and its fallback, if any).
+
     Raises:
         SelectionUndefined: a constrained objective's base has no column on ``pset`` (no far wall).
     """
     obj = get_objective(objective, "merge.objective", allowed=policy_objectives())
-    base = search_policy(pset, obj.base if obj.constraint is not None else objective, u_grid, d_grid, mode=mode,
-                         max_depth_m=max_depth_m, fixed_u=fixed_u, fixed_d=fixed_d, heads=heads)
+    weights = sorted({float(w) for w in ((1.0,) if refine_weights is None else refine_weights)}, reverse=True)
+    if not weights:
+        raise ValueError("refine_weights is empty")
+    best: PolicySearchResult | None = None
+    per_weight: dict[str, Any] = {}
+    for w in weights:
+        res = _search_one_weight(pset, obj, u_grid, d_grid, mode, max_depth_m, fixed_u, fixed_d, heads, w)
+        per_weight[f"{w:g}"] = {"score": res.score, "fallback": res.info.get("fallback")}
+        if best is None or _better(res.score, best.score, obj.higher_is_better):
+            best = res
+    assert best is not None
+    if len(weights) > 1:
+        best = dataclasses.replace(best, info={**best.info, "weights": per_weight})
+    return best
+
+
+def _better(a: float, b: float, higher_is_better: bool) -> bool:
+    """``a`` strictly better than ``b`` (a NaN or infinite score never is; anything beats one)."""
+    if not math.isfinite(a):
+        return False
+    if not math.isfinite(b):
+        return True
+    return a > b if higher_is_better else a < b
+
+
+def _search_one_weight(pset: PredictionSet, obj: Objective, u_grid: Sequence[float] | None,
+                       d_grid: Sequence[float] | None, mode: str, max_depth_m: float, fixed_u: float | None,
+                       fixed_d: float | None, heads: str, refine_weight: float) -> PolicySearchResult:
+    base = search_policy(pset, obj.base if obj.constraint is not None else obj.name, u_grid, d_grid, mode=mode,
+                         max_depth_m=max_depth_m, fixed_u=fixed_u, fixed_d=fixed_d, heads=heads,
+                         refine_weight=refine_weight)
     if obj.constraint is None:
         return base
     if base.info.get("n_columns", 0) == 0:
-        raise SelectionUndefined(f"merge.objective {objective}: {obj.base} is undefined on these validation "
+        raise SelectionUndefined(f"merge.objective {obj.name}: {obj.base} is undefined on these validation "
                                  f"predictions (no column with ground truth >= {FAR_DEPTH_M:g} m)")
     return _constrained(pset, obj, base, mode, max_depth_m, heads)
 
@@ -118,8 +153,9 @@ def _constrained(pset: PredictionSet, obj: Objective, base: PolicySearchResult, 
     corners = {"initial": (math.inf, math.inf), "refine": (-math.inf, -math.inf),
                "paper_default": (DEFAULT_U_THRESHOLD_M, DEFAULT_DISTANCE_THRESHOLD_M)}
     corner_ok = dict.fromkeys(corners, True)
+    w = base.policy.refine_weight
     for k in obj.constraint.bins:
-        scorer = PolicyScorer(_bin_set(pset, k), "depth_err_mean", mode, max_depth_m=max_depth_m)
+        scorer = PolicyScorer(_bin_set(pset, k), "depth_err_mean", mode, max_depth_m=max_depth_m, refine_weight=w)
         if scorer.n_columns == 0:
             continue
         init_err = scorer.baselines()["initial"]
@@ -136,8 +172,8 @@ def _constrained(pset: PredictionSet, obj: Objective, base: PolicySearchResult, 
     fallback = None
     if np.isfinite(table[allowed]).any():
         j, k = best_cell(table, obj.higher_is_better, allowed)
-        policy, score = MergePolicy(float(base.u_grid[j]), float(base.d_grid[k]), mode=mode, heads=heads), \
-            float(table[j, k])
+        policy, score = MergePolicy(float(base.u_grid[j]), float(base.d_grid[k]), mode=mode, heads=heads,
+                                    refine_weight=w), float(table[j, k])
     else:
         candidates = [("paper", MergePolicy(DEFAULT_U_THRESHOLD_M, DEFAULT_DISTANCE_THRESHOLD_M, heads=heads)),
                       ("merge nothing", MergePolicy(mode="initial", heads=heads))]
@@ -200,6 +236,7 @@ class MergedSelector:
         objective: a merge objective name (:func:`u2rle.objectives.merge_objectives`).
         mode, u_grid, d_grid, fixed_u, fixed_d: as :func:`u2rle.merge.search_policy`;
             modes ``"initial"`` / ``"refine"`` score that fixed policy.
+        refine_weights: the blends searched (:func:`search_merge_policy`; ``None``: the paper's switch).
         initial_key: what identifies the initial stage (recorded, and part of the
             refinement stage's cache key: its ``best.pt`` depends on it).
     """
@@ -214,6 +251,7 @@ class MergedSelector:
         fixed_u: float | None = None,
         fixed_d: float | None = None,
         initial_key: str | None = None,
+        refine_weights: Sequence[float] | None = None,
     ) -> None:
         self.objective: Objective = get_objective(objective, "merge.objective", allowed=policy_objectives())
         self.initial = initial
@@ -222,6 +260,7 @@ class MergedSelector:
         self.d_grid = None if d_grid is None else [float(x) for x in d_grid]
         self.fixed_u, self.fixed_d = fixed_u, fixed_d
         self.initial_key = initial_key
+        self.refine_weights = None if refine_weights is None else [float(x) for x in refine_weights]
         self.last_search = None
 
     def describe(self) -> dict[str, Any]:
@@ -233,6 +272,7 @@ class MergedSelector:
             "u_grid": self.u_grid,
             "d_grid": self.d_grid,
             "fixed": {"u_threshold": self.fixed_u, "distance_threshold": self.fixed_d},
+            **({} if self.refine_weights is None else {"refine_weights": self.refine_weights}),
             "initial_key": self.initial_key,
             "n_val": len(self.initial),
         }
@@ -251,7 +291,8 @@ class MergedSelector:
         pset = self.with_refinement(outputs)
         if self.mode in SEARCH_MODES:
             res = search_merge_policy(pset, self.objective.name, self.u_grid, self.d_grid, mode=self.mode,
-                                      fixed_u=self.fixed_u, fixed_d=self.fixed_d)
+                                      fixed_u=self.fixed_u, fixed_d=self.fixed_d,
+                                      refine_weights=self.refine_weights)
             self.last_search = res
             policy, score = res.policy, res.score
         else:
@@ -259,4 +300,5 @@ class MergedSelector:
             score = policy_value(pset, policy, self.objective.name)
         mask = policy.merge_mask(pset.init_floor_lat, pset.init_sigma_lat, pset.camera_height_m)
         return {"score": float(score), "u_threshold": policy.u_threshold,
-                "distance_threshold": policy.distance_threshold, "merged_frac": float(mask.mean())}
+                "distance_threshold": policy.distance_threshold, "refine_weight": policy.refine_weight,
+                "merged_frac": float(mask.mean())}
