@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
                                        always_refine=True) for m in models}
             hn = HorizonNetWorker(args.hn_python, args.horizonnet, prec)
             try:
-                for m, pred in predictors.items():  # warm-up: allocators, oneDNN kernels
+                for pred in predictors.values():  # warm-up: allocators, oneDNN kernels
                     predict_files(pred, chunks[0][:1], tmp / "warm", overlays=False, progress=False)
                 hn.run("raw", warm)
                 order = [*models, "post", "raw"]

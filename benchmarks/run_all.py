@@ -81,8 +81,8 @@ def cases(quick: bool, horizonnet: str | None = None, hn_python: str | None = No
         ("serve", ["bench_serve.py", "--clients", "8", "--requests", "20" if quick else "50"], True),
         # where predict's time goes, per layer group and stage (the tables of docs/speed.md), and
         # what folding + fusion buys in fp32
-        ("profile", ["profile_predict.py", "--repeats", "3" if quick else "5", "--doc", str(ROOT / "docs" / "speed.md")],
-         False),
+        ("profile", ["profile_predict.py", "--repeats", "3" if quick else "5",
+                     "--doc", str(ROOT / "docs" / "speed.md")], False),
         # the GPU recipe: measured on CUDA, "not measured" records elsewhere
         ("gpu_check", ["gpu_check.py"], False),
     ]
