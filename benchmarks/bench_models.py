@@ -325,36 +325,86 @@ def case_model_cost(args) -> list[dict]:
     return recs
 
 
+def _matmul_worker(barrier, out, n: int, repeats: int) -> None:
+    """One process, one thread: ``repeats`` ``n x n`` fp32 matmuls started at a barrier; GMAC/s to ``out``."""
+    torch.set_num_threads(1)
+    a = torch.rand(n, n)
+    for _ in range(2):
+        torch.mm(a, a)
+    barrier.wait()
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        torch.mm(a, a)
+    out.put(repeats * n ** 3 / (time.perf_counter() - t0) / 1e9)
+
+
+def concurrent_matmul_scaling(n_procs: int, n: int = 1024, repeats: int = 30) -> dict[str, float]:
+    """What ``n_procs`` one-thread processes get from this machine together: the summed fp32
+    matmul GMAC/s of ``n_procs`` processes started at once over one such process alone.
+
+    The ceiling of data-parallel training with one thread a replica: on virtual CPUs that
+    share a physical core's arithmetic, or a host that is busy, it is well below ``n_procs``.
+    """
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    rates = {}
+    for k in (1, n_procs):
+        barrier, out = ctx.Barrier(k), ctx.Queue()
+        procs = [ctx.Process(target=_matmul_worker, args=(barrier, out, n, repeats)) for _ in range(k)]
+        for pr in procs:
+            pr.start()
+        got = [out.get(timeout=600) for _ in procs]
+        for pr in procs:
+            pr.join()
+        rates[k] = sum(got)
+    return {"alone_gmac_per_s": rates[1], "together_gmac_per_s": rates[n_procs],
+            "scaling": rates[n_procs] / rates[1]}
+
+
 def case_replicas(args) -> list[dict]:
     """Training samples/s of one stage with 1 and ``--replicas`` N replicas, the same global
     batch, one thread per replica (``u2rle.train.train``, gloo on the CPU); the time is the
-    last epoch's training loop (no spawn, start-up or validation)."""
+    last epoch's training loop (no spawn, start-up or validation). Two rounds, 1 and N
+    replicas alternated, medians; the machine's own ceiling for N one-thread processes
+    (:func:`concurrent_matmul_scaling`) is measured before each round, and the speedup is
+    also given as a fraction of it."""
     import dataclasses
     import tempfile
 
     from u2rle.model import ModelConfig
     from u2rle.train import OptimConfig, TrainConfig, train
 
-    n_train, batch, width = 16, 8, 256
+    n_train, batch, width = 32, 8, 256
     base = TrainConfig(stage="initial", data=f"synthetic:n={n_train},seed=0,val_size=1,test_size=1", width=width,
                        model=ModelConfig(backbone="resnet18", compression="cphc"), workers=0, max_val_samples=1,
                        optim=OptimConfig(epochs=2, batch_size=batch, lr=1e-4))
     cfg = {"backbone": "resnet18", "compression": "cphc", "stage": "initial", "input": f"{width // 2}x{width}",
            "global_batch": batch, "train_samples": n_train, "threads_per_replica": 1, "precision": "fp32",
-           "backend": "gloo", "timed": "last epoch's training loop"}
-    rates = {}
-    with tempfile.TemporaryDirectory(prefix="u2rle-bench-replicas-") as tmp:
-        for n in (1, args.replicas):
-            torch.set_num_threads(n)  # the replicas split the caller's threads: one each
-            res = train(dataclasses.replace(base, replicas=n), Path(tmp) / f"r{n}", progress=False)
-            rates[n] = n_train / res.history[-1]["time/train_s"]
-    torch.set_num_threads(1)
+           "backend": "gloo", "timed": "last epoch's training loop, median of 2 rounds (1 and N alternated)"}
     n = args.replicas
+    rates: dict[int, list[float]] = {1: [], n: []}
+    ceilings = []
+    with tempfile.TemporaryDirectory(prefix="u2rle-bench-replicas-") as tmp:
+        for rnd in range(2):
+            ceilings.append(concurrent_matmul_scaling(n))
+            for k in (1, n):
+                torch.set_num_threads(k)  # the replicas split the caller's threads: one each
+                res = train(dataclasses.replace(base, replicas=k), Path(tmp) / f"r{k}-{rnd}", progress=False)
+                rates[k].append(n_train / res.history[-1]["time/train_s"])
+    torch.set_num_threads(1)
+    r1, rn = median(rates[1]), median(rates[n])
+    ceiling = median([c["scaling"] for c in ceilings])
+    ccfg = {"procs": n, "threads_per_proc": 1, "what": "1024x1024 fp32 torch.mm, summed GMAC/s of N processes at "
+            "once over one alone, measured before each training round"}
     return [
-        record("train_replicas_samples_per_s/1", rates[1], "samples/s", {**cfg, "replicas": 1}),
-        record(f"train_replicas_samples_per_s/{n}", rates[n], "samples/s", {**cfg, "replicas": n}),
-        record(f"train_replicas_speedup/{n}", rates[n] / rates[1], "x", {**cfg, "replicas": n,
+        record("train_replicas_samples_per_s/1", r1, "samples/s", {**cfg, "replicas": 1}, rounds=rates[1]),
+        record(f"train_replicas_samples_per_s/{n}", rn, "samples/s", {**cfg, "replicas": n}, rounds=rates[n]),
+        record(f"train_replicas_speedup/{n}", rn / r1, "x", {**cfg, "replicas": n,
                "meaning": f"{n} replicas / 1 replica training samples/s, same global batch, same run"}),
+        record(f"machine_concurrent_scaling/{n}", ceiling, "x", ccfg, rounds=ceilings),
+        record(f"train_replicas_speedup_vs_machine/{n}", (rn / r1) / ceiling, "fraction",
+               {**cfg, "replicas": n, "meaning": f"train_replicas_speedup/{n} over machine_concurrent_scaling/{n}"}),
     ]
 
 

@@ -35,6 +35,9 @@ HEADLINES = [
     ("train_peak_rss_gb/hcm", "training peak memory, {model}, same setting", "{:.2f} GB"),
     ("train_replicas_speedup/2", "data-parallel training, {replicas} gloo replicas / 1, {model} {input}, global "
      "batch {global_batch}, one thread each (target ≥ 1.6)", "{:.2f}×"),
+    ("machine_concurrent_scaling/2", "machine ceiling for that: {procs} one-thread processes at once / one alone, "
+     "summed fp32 matmul GMAC/s, same run", "{:.2f}×"),
+    ("train_replicas_speedup_vs_machine/2", "data-parallel speedup as a fraction of that ceiling", "{:.2f}"),
     ("matmul_peak_gmac_per_s/fp32", "machine peak: 1024² fp32 matmul, same run and threads", "{:.1f} GMAC/s"),
     ("matmul_peak_gmac_per_s/bf16", "machine peak: 1024² bf16 matmul, same run and threads", "{:.1f} GMAC/s"),
     ("predict_efficiency_vs_matmul_peak", "predict ({predict}, {model} {input}, {precision}): MAC/s over the "

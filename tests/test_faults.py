@@ -182,6 +182,7 @@ def _listening(port: int) -> list[str]:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_sigterm_to_mlflow_server_command_stops_its_server(tmp_path):
     port = free_port()
     log = tmp_path / "server.log"

@@ -394,7 +394,9 @@ def test_load_backbone_weights_clear_errors(tmp_path) -> None:
         load_backbone_weights(ResNet("resnet18"), tmp_path / "nowhere.pth")
 
 
-@pytest.mark.parametrize("compression", COMPRESSIONS)
+# cphc (the default design) in the default suite; the other two designs in the long suite
+@pytest.mark.parametrize("compression", [c if c == "cphc" else pytest.param(c, marks=pytest.mark.long)
+                                         for c in COMPRESSIONS])
 def test_bf16_autocast_and_channels_last(compression: str) -> None:
     model = _model("resnet18", compression, "initial").eval()
     x = _images(2, 128, seed=5)

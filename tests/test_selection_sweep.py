@@ -46,7 +46,8 @@ def _children(uri, experiment):
         next(r for r in runs if r.data.tags.get("u2rle.role") == "sweep")
 
 
-@pytest.mark.parametrize("objective", ["depth_err_mean", "iou2d"])
+# the max direction (iou2d) in the default suite, the min direction in the long suite
+@pytest.mark.parametrize("objective", [pytest.param("depth_err_mean", marks=pytest.mark.long), "iou2d"])
 def test_best_trial_is_the_argmin_or_argmax_of_its_objective(tmp_path, objective):
     from pipelines.sweep import run_sweep
 

@@ -275,8 +275,11 @@ def test_unreadable_space_is_a_clear_error(tmp_path):
     assert "broken.yaml" in out.stderr and "lrr" in out.stderr
 
 
+@pytest.mark.long
 def test_summary_json_written(tmp_path):
-    """`u2rle sweep` on the shipped debug space (the README's main command, scaled down)."""
+    """`u2rle sweep` on the shipped debug space (the README's main command, scaled down).
+
+    Long suite: the main command itself runs the same sweep before the tests in CI."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     out = _cli("sweep", "--space", str(ROOT / "search_spaces" / "debug.yaml"), "--tracking-uri", uri,
                "--storage", str(tmp_path / "sweeps"), "--num-samples", "2", "--set", "shared.optim.epochs=1",

@@ -21,9 +21,10 @@ that follow one worker's recipe:
 * **Batch norm** normalises with the statistics of the global batch: ``SyncBatchNorm``
   on CUDA (NCCL). On the CPU (gloo) torch 2.13's ``SyncBatchNorm`` refuses CPU tensors
   (its kernels ``batch_norm_stats`` and the rest exist for CUDA only), so
-  :class:`ReplicaBatchNorm` computes the same two-pass mean and variance with
+  :class:`ReplicaBatchNorm` computes the same mean and variance with
   autograd-aware all-reduces. Running statistics use the global count (unbiased
-  variance), as one worker's BatchNorm does.
+  variance), as one worker's BatchNorm does. It all-reduces once a layer each way (sums
+  and sums of squares in one message), since each collective makes the replicas wait.
 * **Dropout** draws per replica: each replica reseeds torch at the start of an epoch from
   ``(seed, epoch, rank)``, so a resumed run repeats an uninterrupted one.
 * **Rank 0 writes**: ``config.yaml``, checkpoints, ``metrics.json``, the ``report`` calls
@@ -94,10 +95,13 @@ class ReplicaBatchNorm(nn.modules.batchnorm._BatchNorm):
     """BatchNorm (any ``(B, C, ...)`` input) whose training statistics are those of the
     global batch across the process group: the CPU/gloo counterpart of ``SyncBatchNorm``.
 
-    Two passes, like one worker's kernel: ``mean = sum(x) / n`` all-reduced, then
-    ``var = sum((x - mean)^2) / n`` all-reduced (``n`` the global count per channel);
-    both reductions are an all-reduce whose backward all-reduces the gradients, so the
-    gradient is that of the global batch too.
+    One all-reduce a layer forward and one backward: each replica's per-channel ``sum(x)``,
+    ``sum(x^2)`` (accumulated in float64, so ``var = E[x^2] - mean^2`` loses nothing to
+    cancellation at these sizes) and count are summed over the group in one message, whose
+    backward all-reduces their gradients, so the gradient is that of the global batch too.
+    Every collective is a point where the replicas wait for each other, so there is one per
+    direction, not one per statistic. The normalisation is one fused pass,
+    ``x * scale + shift`` with ``scale = weight / sqrt(var + eps)``.
     Eval mode (or no process group) is plain BatchNorm with the running statistics.
     """
 
@@ -109,18 +113,25 @@ class ReplicaBatchNorm(nn.modules.batchnorm._BatchNorm):
         self._check_input_dim(x)
         if not (self.training and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
+        c = x.shape[1]
         dims = [0, *range(2, x.dim())]
-        shape = [1, x.shape[1]] + [1] * (x.dim() - 2)
+        shape = [1, c] + [1] * (x.dim() - 2)
         xf = x.float()
-        local = torch.cat([xf.sum(dims), xf.new_tensor([x.numel() // x.shape[1]])])
-        total = _AllReduceSum.apply(local)  # (C + 1,) sums over every replica
+        s1 = xf.sum(dims, dtype=torch.float64)
+        s2 = (xf * xf).sum(dims, dtype=torch.float64)
+        local = torch.cat([s1, s2, s1.new_tensor([x.numel() // c])])
+        total = _AllReduceSum.apply(local)  # (2 C + 1,) sums over every replica
         n = float(total[-1].detach())
-        mean = total[:-1] / n  # (C,)
-        xc = xf - mean.view(shape)
-        var = _AllReduceSum.apply((xc * xc).sum(dims)) / n  # (C,) biased, as normalisation uses
-        y = xc * torch.rsqrt(var + self.eps).view(shape)
+        mean64 = total[:c] / n
+        var64 = (total[c:2 * c] / n - mean64 * mean64).clamp_min(0.0)  # biased, as normalisation uses
+        mean, var = mean64.float(), var64.float()
+        scale = torch.rsqrt(var + self.eps)
         if self.affine:
-            y = y * self.weight.view(shape) + self.bias.view(shape)
+            scale = scale * self.weight
+        shift = -mean * scale
+        if self.affine:
+            shift = shift + self.bias
+        y = torch.addcmul(shift.view(shape), xf, scale.view(shape))
         if self.track_running_stats:
             self._update_running(mean.detach(), var.detach(), n)
         return y.to(x.dtype)

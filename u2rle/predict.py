@@ -123,7 +123,11 @@ class LayoutPrediction:
 
     def to_json(self) -> dict[str, Any]:
         def arr(a: np.ndarray, digits: int = 6) -> list:
-            return [None if not np.isfinite(v) else round(float(v), digits) for v in a]
+            v = np.round(np.asarray(a, dtype=np.float64), digits)
+            out = v.tolist()
+            for i in np.flatnonzero(~np.isfinite(v)):  # JSON has no inf / nan
+                out[i] = None
+            return out
 
         return {
             "width": self.width,
@@ -139,8 +143,8 @@ class LayoutPrediction:
             "sigma": arr(self.sigma),
             "uncertainty_m": arr(self.uncertainty_m, 4),
             "merged": [bool(v) for v in self.merged],
-            "polygon_m": [[round(float(x), 4), round(float(y), 4)] for x, y in self.polygon_m],
-            "polygon_simplified_m": [[round(float(x), 4), round(float(y), 4)] for x, y in self.polygon_simplified_m],
+            "polygon_m": np.round(np.asarray(self.polygon_m, dtype=np.float64), 4).tolist(),
+            "polygon_simplified_m": np.round(np.asarray(self.polygon_simplified_m, dtype=np.float64), 4).tolist(),
             "corner": None if self.corner is None else arr(self.corner, 4),
             "floor_plan": (self.floor_plan or self.plan()).to_json(),
             "conventions": "latitudes in radians, positive up; column c at longitude ((c+0.5)/W-0.5)*2pi; "
@@ -516,7 +520,8 @@ def write_outputs(out: Path, loaded: LoadedImage, pred: LayoutPrediction, camera
     plan = pred.plan(manhattan)
     if export:  # textured with the panorama at the model's width
         write_exports(plan, loaded.image, out, name, file_formats(export))
-    (out / f"{name}.json").write_text(json.dumps({"image": str(loaded.path), **pred.to_json()}, indent=1))
+    # one line: json's C encoder (an indented dump runs its Python encoder, 4x slower on 1024 columns)
+    (out / f"{name}.json").write_text(json.dumps({"image": str(loaded.path), **pred.to_json()}))
     if not overlays:
         return
     cv2.imwrite(str(out / f"{name}_overlay.png"),
