@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import sys
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
+from pipelines.mlflow_server import free_port
 from u2rle.distributed import convert_batchnorm
 from u2rle.model import build_model
 
@@ -43,12 +43,6 @@ CONFIGS = [  # (label, processes, global batch norm, DDP)
     ("+ DDP gradients, local batch norm", 2, False, True),
     ("+ both (replicas: 2)", 2, True, True),
 ]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _step_time(model: torch.nn.Module, x: torch.Tensor, steps: int) -> float:
@@ -86,7 +80,7 @@ def _worker(rank: int, world: int, global_bn: bool, ddp: bool, port: int, steps:
 def measure(world: int, global_bn: bool, ddp: bool, steps: int) -> float:
     """The slowest process's median step time (s): the step is as slow as its slowest replica."""
     ctx = mp.get_context("spawn")
-    out, port = ctx.Queue(), _free_port()
+    out, port = ctx.Queue(), free_port()
     procs = [ctx.Process(target=_worker, args=(r, world, global_bn, ddp, port, steps, out)) for r in range(world)]
     for p in procs:
         p.start()

@@ -99,26 +99,15 @@ def search_merge_policy(
     weights = sorted({float(w) for w in ((1.0,) if refine_weights is None else refine_weights)}, reverse=True)
     if not weights:
         raise ValueError("refine_weights is empty")
-    best: PolicySearchResult | None = None
-    per_weight: dict[str, Any] = {}
-    for w in weights:
-        res = _search_one_weight(pset, obj, u_grid, d_grid, mode, max_depth_m, fixed_u, fixed_d, heads, w)
-        per_weight[f"{w:g}"] = {"score": res.score, "fallback": res.info.get("fallback")}
-        if best is None or _better(res.score, best.score, obj.higher_is_better):
-            best = res
-    assert best is not None
+    results = [_search_one_weight(pset, obj, u_grid, d_grid, mode, max_depth_m, fixed_u, fixed_d, heads, w)
+               for w in weights]
+    i = obj.best_index([r.score for r in results])  # first on ties: the larger weight
+    best = results[0 if i is None else i]
     if len(weights) > 1:
+        per_weight = {f"{w:g}": {"score": r.score, "fallback": r.info.get("fallback")}
+                      for w, r in zip(weights, results, strict=True)}
         best = dataclasses.replace(best, info={**best.info, "weights": per_weight})
     return best
-
-
-def _better(a: float, b: float, higher_is_better: bool) -> bool:
-    """``a`` strictly better than ``b`` (a NaN or infinite score never is; anything beats one)."""
-    if not math.isfinite(a):
-        return False
-    if not math.isfinite(b):
-        return True
-    return a > b if higher_is_better else a < b
 
 
 def _search_one_weight(pset: PredictionSet, obj: Objective, u_grid: Sequence[float] | None,
