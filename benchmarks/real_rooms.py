@@ -63,6 +63,13 @@ from u2rle.metrics import evaluate_predictions  # noqa: E402
 from u2rle.train import TrainConfig, train  # noqa: E402
 
 POLICY = MergePolicy(u_threshold=0.2, distance_threshold=5.0)
+# the fine-tune recipes the cross-validated arm (ftcv) chooses among: the rate of the compression,
+# LSTM and heads, the encoder's share of it, and whether the encoder keeps its batch-norm statistics
+FT_RECIPES: dict[str, dict[str, Any]] = {
+    "lr1e-4": {"lr": 1e-4, "encoder_lr_mult": 1.0, "freeze_encoder_bn": False},
+    "lr1e-4_enc0.1_bnfrozen": {"lr": 1e-4, "encoder_lr_mult": 0.1, "freeze_encoder_bn": True},
+    "lr1e-5": {"lr": 1e-5, "encoder_lr_mult": 1.0, "freeze_encoder_bn": False},
+}
 # arms trained on synthetic rooms only; every other arm is a fine-tune on the training panoramas
 PRETRAIN_ARMS = ("procedural", "real", "anneal")
 
@@ -86,10 +93,14 @@ def _depth_1_4(pset, policy: MergePolicy) -> float:
 
 def _stage_cfg(stage: str, data: str, args: argparse.Namespace, epochs: int, lr: float, batch: int,
                init: str | None = None, photometric: bool = False, schedule: str = "constant",
-               finetune: bool = False) -> TrainConfig:
+               finetune: bool | dict[str, Any] = False) -> TrainConfig:
+    """One stage's config. ``finetune``: ``True`` for the fine-tune of ``--ft-*``, or a
+    recipe ``{"encoder_lr_mult": ..., "freeze_encoder_bn": ...}`` (the cross-validated arm)."""
     optim = {"epochs": epochs, "batch_size": batch, "lr": lr, "schedule": schedule}
+    if finetune is True:
+        finetune = {"encoder_lr_mult": args.ft_encoder_lr_mult, "freeze_encoder_bn": args.ft_freeze_bn}
     if finetune:  # only the fine-tune's encoder keeps its own rate / statistics
-        optim.update(encoder_lr_mult=args.ft_encoder_lr_mult, freeze_encoder_bn=args.ft_freeze_bn)
+        optim.update(encoder_lr_mult=finetune["encoder_lr_mult"], freeze_encoder_bn=finetune["freeze_encoder_bn"])
     extra: dict[str, Any] = {}
     if stage == "refine" and args.refine_floor_weight:
         extra["loss"] = {"floor_weight": args.refine_floor_weight}
@@ -146,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="the refinement stage's loss.floor_weight (e.g. metric: the floor term in metres)")
     ap.add_argument("--ratio", type=float, default=0.8, help="appearance_ratio of the real arm")
     ap.add_argument("--arms", default="procedural,real,finetune",
-                    help="comma-separated: procedural, real, anneal, mix, hires, finetune")
+                    help="comma-separated: procedural, real, anneal, mix, hires, finetune, ftcv")
     ap.add_argument("--mix-repeat", type=int, default=17,
                     help="copies of the training rooms' real panoramas per epoch in the mix arm")
     ap.add_argument("--anneal-epochs", type=int, default=3,
@@ -158,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the arm whose last weights the fine-tune starts from")
     ap.add_argument("--ft-name", default="finetune",
                     help="name of the fine-tune arm (a second fine-tune from later weights gets its own)")
+    ap.add_argument("--ft-recipes", default=",".join(FT_RECIPES),
+                    help=f"the ftcv arm's candidate fine-tunes, comma-separated from {', '.join(FT_RECIPES)}")
     ap.add_argument("--report-only", action="store_true", help="rewrite results.md from results.json and stop")
     ap.add_argument("--compare", nargs="+", type=Path, metavar="DIR",
                     help="several --out folders (e.g. two encoders, two seeds each): write one table and one plot "
@@ -321,6 +334,13 @@ def main(argv: list[str] | None = None) -> int:
                                               "samples_seen": origin["samples_seen"] + 2 * k * n_train, **s})
                     save()
                     print(f"[{ft} epoch {k}] held-out {s}", flush=True)
+    if "ftcv" in arms:
+        start = _last_pt(out, args.ft_from)
+        if not all(p.is_file() for p in start.values()):
+            print(f"ftcv: the {args.ft_from} arm has not finished; skipped", flush=True)
+        else:
+            results["ftcv"] = _finetune_cv(args, out, zind, start, results.get("ftcv", {}), results, save)
+            save()
     if args.policy_on_train:
         seen = list(dict.fromkeys(q["arm"] for q in results["points"]))
         arms_done = [a for a in PRETRAIN_ARMS if a in seen] + [a for a in seen if a not in PRETRAIN_ARMS]
@@ -445,6 +465,124 @@ def _inference_study(out: Path, zind: str, width: int, arm: str) -> dict[str, An
             rows["polygon"][f"{name}: {variant}"] = float(np.mean(ious))
     print(f"[inference study] {rows}", flush=True)
     return rows
+
+
+FTCV_RULE = ("highest mean over the training rooms of the left-out room's merged 2D IoU (leave-one-room-out; "
+             "epoch 0 = no fine-tune; ties: fewer epochs)")
+
+
+def _ftcv_choice(folds: dict[str, dict[str, dict[str, dict[str, float]]]], rooms: list[str], recipes: list[str],
+                 epochs: int) -> tuple[dict[str, float], tuple[str, int]]:
+    """Every candidate's cross-validation score (``"recipe@k"``: the mean over ``rooms`` of
+    the left-out room's 2D IoU) and the chosen ``(recipe, k)``: the highest score, ties to
+    fewer epochs; ``("pretrained", 0)``, no fine-tune, is a candidate."""
+    cands = [("pretrained", 0)] + [(r, k) for r in recipes for k in range(1, epochs + 1)]
+    cv = {f"{r}@{k}": float(np.mean([folds[room][r][str(k)]["iou2d"] for room in rooms])) for r, k in cands}
+    best = max(cands, key=lambda c: (cv[f"{c[0]}@{c[1]}"], -c[1]))
+    return cv, best
+
+
+def _finetune_cv(args: argparse.Namespace, out: Path, zind: str, start: dict[str, Path], state: dict[str, Any],
+                 results: dict[str, Any], save) -> dict[str, Any]:
+    """Choose a fine-tune without the held-out rooms: leave-one-room-out cross-validation on
+    the training rooms.
+
+    For each training room R and each recipe of ``--ft-recipes``, both stages are fine-tuned
+    from ``start`` on the other training rooms' panoramas, 1 to ``--ft-epochs`` epochs, and
+    the merged model (paper policy) is scored on R after each epoch. Epoch 0, the pre-trained
+    models untouched, is scored on every R too and is a candidate like any other: a
+    fine-tune is chosen only where it beats keeping what pre-training learned. The choice is
+    the (recipe, epochs) of the highest mean over rooms of R's 2D IoU (ties: fewer epochs).
+    Then every recipe is run on all training rooms and scored on the held-out rooms, the
+    chosen one marked: those scores are reported, never used to choose. Resumable (each
+    run advances one epoch at a time; scores are kept in ``state``)."""
+    recipes = [r.strip() for r in args.ft_recipes.split(",") if r.strip()]
+    unknown = [r for r in recipes if r not in FT_RECIPES]
+    if unknown:
+        raise SystemExit(f"--ft-recipes: unknown {unknown}; choose from {', '.join(FT_RECIPES)}")
+    rooms = results["protocol"]["train_rooms"]
+    if len(rooms) < 2:
+        raise SystemExit(f"ftcv: cross-validation needs two training rooms or more, got {rooms}")
+    cache = out / "pred-cache"
+    folds = state.setdefault("folds", {})  # room -> recipe -> epoch -> score ("0": pre-trained)
+    heldout = state.setdefault("heldout", {})  # recipe -> epoch -> held-out score
+
+    def run(tag: str, data: str, recipe: str, k: int) -> dict[str, Path]:
+        rc = FT_RECIPES[recipe]
+        ck = {}
+        for stage in ("initial", "refine"):
+            cfg = _stage_cfg(stage, data, args, k, rc["lr"], args.ft_batch, init=str(start[stage]),
+                             photometric=True, finetune=rc)
+            ck[stage] = train(cfg, out / "ftcv" / tag / recipe / stage, progress=False, resume=True).last_checkpoint
+        return ck
+
+    def room_score(ck: dict[str, Path], room: str) -> dict[str, float]:
+        pset = cached_predictions(ck["initial"], ck["refine"], f"{zind},rooms={room}", "train", cache,
+                                  width=args.width, batch_size=4)
+        rows = evaluate_predictions(pset, POLICY)
+        return {"iou2d": float(rows["merged"]["iou2d"]), "depth_err_1_4m": _depth_1_4(pset, POLICY),
+                "n_panos": int(len(pset.gt_depth_m))}
+
+    for room in rooms:
+        tag = "fold-" + room.rsplit("/", 1)[-1]
+        by = folds.setdefault(room, {})
+        if "0" not in by.setdefault("pretrained", {}):
+            by["pretrained"]["0"] = room_score(start, room)
+            save()
+        for recipe in recipes:
+            got = by.setdefault(recipe, {})
+            for k in range(1, args.ft_epochs + 1):
+                if str(k) in got:
+                    continue
+                ck = run(tag, f"{zind},exclude_rooms={room}", recipe, k)
+                got[str(k)] = room_score(ck, room)
+                save()
+                print(f"[ftcv {tag} {recipe} epoch {k}] {got[str(k)]}", flush=True)
+    cv, best = _ftcv_choice(folds, rooms, recipes, args.ft_epochs)
+    state["cv_iou2d"] = cv
+    state["choice"] = {"recipe": best[0], "epochs": best[1], "cv_iou2d": cv[f"{best[0]}@{best[1]}"],
+                       "rule": FTCV_RULE}
+    if "0" not in heldout.setdefault("pretrained", {}):
+        heldout["pretrained"]["0"] = _score(start["initial"], start["refine"], zind, cache, args.width)
+    for recipe in recipes:
+        got = heldout.setdefault(recipe, {})
+        for k in range(1, args.ft_epochs + 1):
+            if str(k) not in got:
+                ck = run("all", zind, recipe, k)
+                got[str(k)] = _score(ck["initial"], ck["refine"], zind, cache, args.width)
+                save()
+    state["recipes"] = {r: FT_RECIPES[r] for r in recipes}
+    state["rooms"] = rooms
+    state["epochs"] = args.ft_epochs
+    state["from_arm"] = args.ft_from
+    chosen = heldout[best[0]][str(best[1])]
+    print(f"[ftcv] chose {best} (cv 2D IoU {100 * cv[f'{best[0]}@{best[1]}']:.1f} %); held-out merged "
+          f"{100 * chosen['iou2d']:.1f} % against {100 * heldout['pretrained']['0']['iou2d']:.1f} % pre-trained",
+          flush=True)
+    return state
+
+
+def _ftcv_markdown(st: dict[str, Any]) -> list[str]:
+    """The cross-validated fine-tune: every candidate's CV score beside its held-out score."""
+    rooms = st["rooms"]
+    ch = st["choice"]
+    short = [r.rsplit("/", 1)[-1] for r in rooms]
+    lines = ["", f"Fine-tuning chosen by leave-one-room-out cross-validation on the training rooms "
+             f"({', '.join(short)}), from the {st['from_arm']} arm's last models, batch 2, photometric augmentation; "
+             f"rule: {ch['rule']}. Chosen: **{ch['recipe']}, {ch['epochs']} epoch(s)**. The held-out columns are "
+             "reported, never used to choose:", "",
+             "| recipe | epochs | CV: mean left-out room 2D IoU % | " + " | ".join(f"{r} %" for r in short)
+             + " | held-out merged % | held-out initial % | held-out refine % | held-out depth err 1-4 m (m) |",
+             "|---|---:|---:|" + "---:|" * len(rooms) + "---:|---:|---:|---:|"]
+    for recipe in ["pretrained", *st["recipes"]]:
+        for k in sorted(st["heldout"].get(recipe, {}), key=int):
+            h = st["heldout"][recipe][k]
+            mark = " (chosen)" if (recipe, int(k)) == (ch["recipe"], ch["epochs"]) else ""
+            per_room = " | ".join(f"{100 * st['folds'][r][recipe][k]['iou2d']:.1f}" for r in rooms)
+            lines.append(f"| {recipe}{mark} | {k} | {100 * st['cv_iou2d'][f'{recipe}@{k}']:.1f} | {per_room} "
+                         f"| {100 * h['iou2d']:.1f} | {100 * h['iou2d_initial']:.1f} | {100 * h['iou2d_refine']:.1f} "
+                         f"| {h['depth_err_1_4m']:.3f} |")
+    return lines
 
 
 def _score_stage(checkpoint: Path, zind: str, width: int) -> dict[str, float]:
@@ -688,6 +826,8 @@ def _markdown(results: dict[str, Any]) -> str:
                          f"| {100 * r['merged_frac_searched']:.0f} % | {100 * r['iou2d_searched']:.1f} "
                          f"| {100 * r['iou2d_paper']:.1f} | {100 * r['iou2d_initial']:.1f} "
                          f"| {100 * r['iou2d_refine']:.1f} | {r['depth_err_1_4m_searched']:.3f} |")
+    if results.get("ftcv", {}).get("choice"):
+        lines += _ftcv_markdown(results["ftcv"])
     st = results.get("inference_study")
     if st:
         lines += ["", f"Inference-side variants of the {st['arm']} arm's last models (thresholds searched on the "

@@ -90,3 +90,42 @@ def test_compare_table_and_plot_of_two_encoders(rr, tmp_path):
         "| ResNet-18 from random init, seed 1 | 1 | 600 | 39.0 | 41.0 | 39.0 | +2.0 | +0.0 | 0.500 |",
     ]
     assert (tmp_path / "cmp" / "compare_iou_vs_samples.png").stat().st_size > 10_000
+
+
+def _fold(iou: float) -> dict[str, float]:
+    return {"iou2d": iou, "depth_err_1_4m": 0.5, "n_panos": 1}
+
+
+def test_ftcv_choice_is_the_best_mean_over_rooms_and_keeps_pretraining_unless_beaten(rr):
+    rooms = ["h/f/room_a", "h/f/room_b"]
+    # recipe "x" wins room a by a lot at epoch 2 but loses room b; "y" is best on the mean
+    folds = {
+        "h/f/room_a": {"pretrained": {"0": _fold(0.50)}, "x": {"1": _fold(0.55), "2": _fold(0.70)},
+                       "y": {"1": _fold(0.56), "2": _fold(0.52)}},
+        "h/f/room_b": {"pretrained": {"0": _fold(0.60)}, "x": {"1": _fold(0.58), "2": _fold(0.40)},
+                       "y": {"1": _fold(0.66), "2": _fold(0.62)}},
+    }
+    cv, best = rr._ftcv_choice(folds, rooms, ["x", "y"], 2)
+    assert cv == pytest.approx({"pretrained@0": 0.55, "x@1": 0.565, "x@2": 0.55, "y@1": 0.61, "y@2": 0.57})
+    assert best == ("y", 1)
+    # a fine-tune that only ties keeping the pre-trained models is not taken (fewer epochs win)
+    for room, v in (("h/f/room_a", 0.50), ("h/f/room_b", 0.60)):
+        folds[room]["y"]["1"] = _fold(v)
+        folds[room]["y"]["2"] = _fold(v - 0.1)
+        folds[room]["x"]["1"] = _fold(v - 0.01)
+    folds["h/f/room_a"]["x"]["2"] = _fold(0.55)  # x@2: mean 0.475
+    cv, best = rr._ftcv_choice(folds, rooms, ["x", "y"], 2)
+    assert best == ("pretrained", 0) and cv["y@1"] == pytest.approx(cv["pretrained@0"])
+
+
+def test_ftcv_markdown_marks_the_choice_and_prints_every_candidate(rr):
+    rooms = ["h/f/room_a", "h/f/room_b"]
+    held = {"iou2d": 0.5, "iou2d_initial": 0.49, "iou2d_refine": 0.51, "depth_err_1_4m": 0.4}
+    st = {"rooms": rooms, "from_arm": "real", "recipes": {"x": {}}, "epochs": 1,
+          "folds": {r: {"pretrained": {"0": _fold(0.5)}, "x": {"1": _fold(0.6)}} for r in rooms},
+          "heldout": {"pretrained": {"0": held}, "x": {"1": {**held, "iou2d": 0.45}}}}
+    st["cv_iou2d"], best = rr._ftcv_choice(st["folds"], rooms, ["x"], 1)
+    st["choice"] = {"recipe": best[0], "epochs": best[1], "rule": rr.FTCV_RULE}
+    text = "\n".join(rr._ftcv_markdown(st))
+    assert "| x (chosen) | 1 | 60.0 | 60.0 | 60.0 | 45.0 |" in text
+    assert "| pretrained | 0 | 50.0 | 50.0 | 50.0 | 50.0 |" in text

@@ -41,6 +41,38 @@ def test_splits_are_disjoint_by_room_and_cover_everything(zind_root):
     assert [x.name for x in again] == [x.name for x in parts["val"]]
 
 
+def test_rooms_and_exclude_rooms_pick_complete_rooms(zind_root):
+    from u2rle.data import open_spec
+    from u2rle.data.appearance import rooms_of
+
+    kw = dict(selection="all", require_flat_ceiling=False)
+    every = open_dataset("zind", zind_root, **kw)
+    by_room: dict[str, list[str]] = {}
+    for x in every:
+        by_room.setdefault(next(iter(rooms_of([x]))), []).append(x.name)
+    assert len(by_room) >= 3
+    first, second = sorted(by_room)[:2]
+    # a tail of the key, the whole key, a "+"-joined string and a sequence name the same rooms
+    tail = first.split("/")[-1]
+    one = open_dataset("zind", zind_root, rooms=tail, **kw)
+    assert sorted(x.name for x in one) == sorted(by_room[first])
+    assert [x.name for x in open_dataset("zind", zind_root, rooms=first, **kw)] == [x.name for x in one]
+    two = open_spec(f"zind:{zind_root},selection=all,require_flat_ceiling=false,rooms={tail}+{second}")
+    assert sorted(x.name for x in two) == sorted(by_room[first] + by_room[second])
+    rest = open_dataset("zind", zind_root, exclude_rooms=[first, second], **kw)
+    assert sorted(x.name for x in rest) == sorted(n for r, ns in by_room.items() if r not in (first, second)
+                                                  for n in ns)
+    # applied after the split: the rooms of a split, less one, are the split less its panoramas
+    train = open_dataset("zind", zind_root, split="train", **kw)
+    held = next(iter(rooms_of([train[0]])))
+    fold = open_dataset("zind", zind_root, split="train", exclude_rooms=held, **kw)
+    assert sorted(x.name for x in fold) == sorted(x.name for x in train if x.name not in by_room[held])
+    with pytest.raises(ValueError, match="complete_room_99"):
+        open_dataset("zind", zind_root, rooms="complete_room_99", **kw)
+    with pytest.raises(ValueError, match="no complete room named 'room_0'"):
+        open_dataset("zind", zind_root, exclude_rooms="room_0", **kw)  # a tail at "/" only, not a prefix
+
+
 def test_metric_scale_and_heights(zind_root):
     ds = open_dataset("zind", zind_root)
     data = json.loads((zind_root / "000" / "zind_data.json").read_text())

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -111,6 +112,8 @@ def open_zind(
     test_fraction: float = 0.2,
     split_seed: int = 0,
     check_images: bool = True,
+    rooms: str | Sequence[str] | None = None,
+    exclude_rooms: str | Sequence[str] | None = None,
 ) -> SampleList:
     """Open ZInD panos as layout samples.
 
@@ -129,6 +132,12 @@ def open_zind(
             splits of the by-room split (the rest is training).
         split_seed: seed of the by-room split (a seeded hash order of the room ids).
         check_images: skip panos whose image file is missing.
+        rooms, exclude_rooms: keep only these complete rooms, or drop these, after the
+            split (a sequence, or a string joined by ``+``, as in a data spec:
+            ``rooms=complete_room_01+complete_room_05``). A room is named by its key
+            ``home/floor/complete_room`` or by a tail of it (``complete_room_05``,
+            ``floor_01/complete_room_05``); a name that matches no room of the data is an
+            error, so a typo cannot silently keep everything.
     """
     root = Path(root)
     if geometry not in ZIND_GEOMETRIES:
@@ -139,6 +148,8 @@ def open_zind(
         raise ValueError(f"split must be None, 'train', 'val' or 'test', got {split!r}")
     layout_key = ZIND_GEOMETRIES[geometry]
     home_split = _find_partition(root, partition)
+    keep, drop = _room_names(rooms), _room_names(exclude_rooms)
+    matched: set[str] = set()
 
     samples: list[LayoutSample] = []
     skipped: list[tuple[str, str]] = []
@@ -162,9 +173,13 @@ def open_zind(
             fractions = (1.0 - val_fraction - test_fraction, val_fraction, test_fraction)
             room_assign = _room_split(sorted({e[0] for e in entries}), fractions, split_seed)
 
+        for name in keep + drop:
+            matched.update(name for key, *_ in entries if _room_is(key, name))
         for room_key, pano_key, pano, floor_id in entries:
             ident = f"{home}/{pano_key}"
             where = f"{json_path} [{pano_key}]"
+            if (keep and not any(_room_is(room_key, r) for r in keep)) or any(_room_is(room_key, r) for r in drop):
+                continue
             if split is not None:
                 this_split = by_home if by_home is not None else room_assign[room_key]
                 if this_split != split:
@@ -181,10 +196,29 @@ def open_zind(
                 reason = f"bad annotation: {exc}"
             log.debug("ZInD: skip %s: %s", ident, reason)
             skipped.append((ident, reason))
-    desc = f"zind {root} ({geometry}, {selection}, split={split})"
+    unknown = [r for r in keep + drop if r not in matched]
+    if unknown:
+        raise ValueError(f"{root}: no complete room named {', '.join(map(repr, unknown))} "
+                         "(rooms / exclude_rooms take keys such as 'complete_room_01' or "
+                         "'000/floor_01/complete_room_01')")
+    desc = f"zind {root} ({geometry}, {selection}, split={split}" + (
+        f", rooms={'+'.join(keep)}" if keep else "") + (f", exclude_rooms={'+'.join(drop)}" if drop else "") + ")"
     out = SampleList(samples, skipped, desc)
     log.info("%r", out)
     return out
+
+
+def _room_names(value: str | Sequence[str] | None) -> list[str]:
+    if value is None:
+        return []
+    names = value.split("+") if isinstance(value, str) else [str(v) for v in value]
+    return [n.strip().strip("/") for n in names if n.strip().strip("/")]
+
+
+def _room_is(key: str, name: str) -> bool:
+    """Whether the complete room ``key`` (``home/floor/room``) is the one ``name`` names: the
+    whole key or a tail of it at a ``/``."""
+    return key == name or key.endswith("/" + name)
 
 
 def _skip_reason(pano: dict, layout_key: str, selection: str, require_flat_ceiling: bool) -> str | None:
