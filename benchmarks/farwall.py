@@ -740,17 +740,41 @@ def resolution_report() -> str:
 SWEEP_DIR = ROOT / "runs" / "farwall-sweep" / "farwall12"
 SWEEP_CMD = ("u2rle sweep --space search_spaces/farwall.yaml --num-samples 6 --num-cpus 2 "
              "--storage runs/farwall-sweep --name farwall12")
+# the sweep of farwall.yaml with the safe selection (far_depth_err_safe), its champion also
+# scored on the held-out real rooms (--sweep-zind)
+SAFE_SWEEP_DIR = ROOT / "runs" / "farwall-sweep" / "farwall_safe"
+SAFE_SWEEP_CMD = ("u2rle sweep --space search_spaces/farwall.yaml --num-samples 4 --num-cpus 2 "
+                  "--storage runs/farwall-sweep --name farwall_safe")
+SWEEP_ZIND = "zind_metrics.json"  # in the best trial's folder
 
 
-def sweep_report(sweep_dir: Path) -> str:
+def sweep_real_rooms(sweep_dir: Path) -> dict[str, Any]:
+    """The sweep's best trial (chosen on validation) on the held-out real rooms: both stages,
+    the merge with the trial's own policy and with the paper's; written into the trial's
+    folder as ``zind_metrics.json``."""
+    from pipelines.trial import evaluate_trial
+
+    summary = json.loads((sweep_dir / "summary.json").read_text())
+    trial_dir = sweep_dir / "trials" / str(summary["best_trial_id"])
+    rows = evaluate_trial(trial_dir, "test", data=ZIND_SET)
+    out: dict[str, Any] = {k: _short(v) for k, v in rows.items() if isinstance(v, dict)}
+    out.update(data=ZIND_SET, split="test", policy=json.loads((trial_dir / "result.json").read_text())["policy"])
+    (trial_dir / SWEEP_ZIND).write_text(json.dumps(out, indent=1))
+    log.info("best trial %s on the held-out real rooms: %s", trial_dir.name,
+             {k: round(v["iou2d"], 4) for k, v in out.items() if isinstance(v, dict) and "iou2d" in v})
+    return out
+
+
+def sweep_report(sweep_dir: Path, cmd: str = SWEEP_CMD) -> str:
     """The far-wall sweep: every trial's parameters and validation objective, and its best
-    trial (chosen on validation) scored on the far profile's test split."""
+    trial (chosen on validation) scored on the far profile's test split (and on the held-out
+    real rooms, when :func:`sweep_real_rooms` ran)."""
     summary_path = sweep_dir / "summary.json"
     if not summary_path.is_file():
-        return f"The far-wall sweep has not finished (`{SWEEP_CMD}`; no {summary_path.name} in {sweep_dir})."
+        return f"The far-wall sweep has not finished (`{cmd}`; no {summary_path.name} in {sweep_dir})."
     summary = json.loads(summary_path.read_text())
     best = summary.get("best_trial_id")
-    lines = [f"`{SWEEP_CMD}` ({summary.get('n_trials')} trials, {summary.get('n_errored')} errored, "
+    lines = [f"`{cmd}` ({summary.get('n_trials')} trials, {summary.get('n_errored')} errored, "
              f"{summary.get('stage_trainings')} stage trainings, {summary.get('wall_s', 0) / 60:.0f} min); MLflow "
              f"experiment `{summary.get('experiment')}`, the best trial chosen on validation "
              f"(`{summary.get('objective', 'depth_err_mean')}` of the merge on far-rich validation rooms"
@@ -790,6 +814,21 @@ def sweep_report(sweep_dir: Path) -> str:
                   + (f"; with the paper's 0.2 m / 5 m: {ratios(t['merged_paper'])}" if "merged_paper" in t else "")
                   + f" (targets ≤ 0.75, ≤ 1.02); refinement stage better in far bins "
                   f"{', '.join(map(str, wins)) or 'none'} ({len(wins)}/{len(FAR_BINS)})."]
+    zind_p = sweep_dir / "trials" / str(best) / SWEEP_ZIND
+    if best and zind_p.is_file():
+        z = json.loads(zind_p.read_text())
+        lines += ["", f"Best trial {best} on the held-out real ZInD rooms (the protocol of [results.md](results.md), "
+                  "room 06; `python benchmarks/farwall.py --sweep-zind`; depth error by bin, m):", "",
+                  "| Model | 1 | 2 | 3 | 4 | 5 | 2D IoU (%) | minus initial (points) |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for key, label in (("initial", "Initial stage"), ("refine", "Refinement stage"),
+                           ("merged", f"Merged, the trial's policy ({_policy_text(z['policy'])})"),
+                           ("merged_paper", "Merged, paper 0.2 m / 5 m")):
+            if key in z:
+                r = z[key]
+                lines.append(f"| {label} | " + " | ".join(f"{r.get(f'depth_err_{k}m', math.nan):.2f}"
+                                                          for k in range(1, 6))
+                             + f" | {100 * r['iou2d']:.1f} | {100 * (r['iou2d'] - z['initial']['iou2d']):+.1f} |")
     return "\n".join(lines)
 
 
@@ -810,13 +849,13 @@ def real_report(by_seed: dict[int, dict[str, Any]], variant: str = "combo_real")
     sm = seed_summary(by_seed)
     seeds = sm["seeds"]
     res0 = next(iter(by_seed.values()))
+    ref_epochs = res0.get("config", {}).get("optim", {}).get("epochs", EPOCHS)
     cmd = (f"OMP_NUM_THREADS=1 python benchmarks/farwall.py --recipe real --seed {','.join(map(str, seeds))} "
            f"--only {variant}")
     lines = ["<!-- generated by `python benchmarks/farwall.py --report`; do not edit by hand -->", "",
              f"`{cmd}`: both stages EfficientNet-Lite0 from its ImageNet weights + CPHC, LSTM 64, "
              f"{WIDTH // 2}x{WIDTH}; the initial stage on 300 real-appearance rooms, {INITIAL_EPOCHS} epochs; the "
-             f"refinement stage {res0['what'].split(': ', 1)[-1]}, {res0.get('config', {}).get('optim', {}).get('epochs', EPOCHS)} epochs. "
-             "Training seeds "
+             f"refinement stage {res0['what'].split(': ', 1)[-1]}, {ref_epochs} epochs. Training seeds "
              f"{', '.join(map(str, seeds))}; mean ± sample std over seeds. Safe selection: {selection_rule()}.", ""]
     far_r, near_r = sm["far_real"]["checks"], [sm[k]["checks"] for k in ("far", "far_real", "default")]
     zind = [by_seed[s]["test"]["zind"] for s in seeds if "zind" in by_seed[s]["test"]]
@@ -894,6 +933,9 @@ def write_report(path: Path, results_doc: Path | None = None) -> None:
         short, _ = seed_report(by_variant, RESULTS_VARIANTS)
         _splice(results_doc, "<!-- farwall:start -->", "<!-- farwall:end -->",
                 (short + tail).replace(f"{ROOT}/", ""), "Results")
+    if (SAFE_SWEEP_DIR / "summary.json").is_file():
+        _splice(path, "<!-- sweep_safe:start -->", "<!-- sweep_safe:end -->",
+                sweep_report(SAFE_SWEEP_DIR, SAFE_SWEEP_CMD).replace(f"{ROOT}/", ""), "Far walls")
     real_runs = seed_results("real-")
     for variant, marker in REAL_VARIANTS.items():
         real = real_runs.get(variant)
@@ -921,6 +963,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="procedural: ResNet-18, procedural initial stage; real: Lite0 (ImageNet), real-appearance "
                     "initial stage (farwall_real.yaml)")
     ap.add_argument("--report", action="store_true", help="only write the tables into docs/farwall.md")
+    ap.add_argument("--sweep-zind", action="store_true",
+                    help=f"score the best trial of {SAFE_SWEEP_DIR.relative_to(ROOT)} on the held-out real rooms, then "
+                    "write the report")
     ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "farwall.md")
     ap.add_argument("--results-doc", type=Path, default=ROOT / "docs" / "results.md",
                     help="where the seed study's table goes (between its markers)")
@@ -929,7 +974,12 @@ def main(argv: list[str] | None = None) -> None:
                     help="score finished variants again from their checkpoints and prediction caches (new merge "
                     "rows; no training)")
     args = ap.parse_args(argv)
-    if args.report:
+    if args.sweep_zind:
+        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+        os.chdir(ROOT)
+        _setup_logging(SAFE_SWEEP_DIR / "zind.log")
+        sweep_real_rooms(SAFE_SWEEP_DIR)
+    if args.report or args.sweep_zind:
         write_report(args.doc, args.results_doc)
         return
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))

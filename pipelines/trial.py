@@ -464,12 +464,13 @@ def _draw_overlays(pset, policy: MergePolicy, work: Path, n: int, spec: str, spl
     return out
 
 
-def evaluate_trial(result_dir: str | Path, split: str = "test") -> dict[str, dict[str, Any]]:
-    """Score a finished trial's stages and chosen policy on another split (e.g. test)."""
+def evaluate_trial(result_dir: str | Path, split: str = "test", data: str | None = None) -> dict[str, dict[str, Any]]:
+    """Score a finished trial's stages and chosen policy on another split (e.g. test), of
+    the trial's own data (its ``test_data`` for the test split) or of ``data``."""
     result_dir = Path(result_dir)
     res = json.loads((result_dir / "result.json").read_text())
     cfg = from_dict(TrainConfig, load_yaml(result_dir / "initial.yaml"), str(result_dir / "initial.yaml"))
-    spec = (res.get("test_data") or cfg.data) if split == "test" else cfg.data
+    spec = data or ((res.get("test_data") or cfg.data) if split == "test" else cfg.data)
     cache = StageCache(Path(res["stages"]["initial"]).parent.parent.parent)
     pset = cached_predictions(res["stages"]["initial"], res["stages"]["refine"], spec, split,
                               cache.root / "predictions", width=cfg.width, batch_size=cfg.optim.batch_size,

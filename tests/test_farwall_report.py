@@ -141,3 +141,26 @@ def test_real_recipe_report_checks_each_target_and_the_held_out_rooms(farwall):
     held = next(ln for ln in lines if "held-out real ZInD rooms (12 panoramas)" in ln and "own policy" in ln)
     assert "+2.0 ± 1.4 points" in held  # +3 and +1 points
     assert "--recipe real --seed 0,1 --only combo_real" in text and "s1: safe 0.2 / 4" in text
+
+
+def test_sweep_report_prints_the_champion_on_the_held_out_real_rooms(farwall, tmp_path):
+    import json
+
+    sweep = tmp_path / "sweep"
+    trial = sweep / "trials" / "t1"
+    trial.mkdir(parents=True)
+    (sweep / "summary.json").write_text(json.dumps({"best_trial_id": "t1", "n_trials": 1, "n_errored": 0,
+                                                    "objective": "far_depth_err_safe"}))
+    (trial / "params.json").write_text(json.dumps({"refine.loss.nu": 5.0}))
+    (trial / "result.json").write_text(json.dumps({"metrics": {"objective": 0.3}, "policy": {}}))
+    # the merge 2.5 points under the initial stage, the paper's +0.5
+    z = {"initial": _row([0.3] * 10, 0.500), "refine": _row([0.4] * 10, 0.450),
+         "merged": _row([0.35] * 10, 0.475), "merged_paper": _row([0.3] * 10, 0.505),
+         "policy": {"u_threshold": 0.74, "distance_threshold": 0.57}}
+    (trial / farwall.SWEEP_ZIND).write_text(json.dumps(z))
+    text = farwall.sweep_report(sweep, "u2rle sweep X")
+    assert "| Merged, the trial's policy (0.74 / 0.57) | 0.35 | 0.35 | 0.35 | 0.35 | 0.35 | 47.5 | -2.5 |" in text
+    assert "| Merged, paper 0.2 m / 5 m | 0.30 | 0.30 | 0.30 | 0.30 | 0.30 | 50.5 | +0.5 |" in text
+    assert "`u2rle sweep X` (1 trials" in text
+    (trial / farwall.SWEEP_ZIND).unlink()
+    assert "held-out real ZInD rooms" not in farwall.sweep_report(sweep, "u2rle sweep X")
