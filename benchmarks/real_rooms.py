@@ -339,7 +339,8 @@ def main(argv: list[str] | None = None) -> int:
         if not all(p.is_file() for p in start.values()):
             print(f"ftcv: the {args.ft_from} arm has not finished; skipped", flush=True)
         else:
-            results["ftcv"] = _finetune_cv(args, out, zind, start, results.get("ftcv", {}), results, save)
+            # the state lives in results from the start: every save() keeps the scores so far
+            _finetune_cv(args, out, zind, start, results.setdefault("ftcv", {}), results, save)
             save()
     if args.policy_on_train:
         seen = list(dict.fromkeys(q["arm"] for q in results["points"]))
@@ -826,7 +827,7 @@ def _markdown(results: dict[str, Any]) -> str:
                          f"| {100 * r['merged_frac_searched']:.0f} % | {100 * r['iou2d_searched']:.1f} "
                          f"| {100 * r['iou2d_paper']:.1f} | {100 * r['iou2d_initial']:.1f} "
                          f"| {100 * r['iou2d_refine']:.1f} | {r['depth_err_1_4m_searched']:.3f} |")
-    if results.get("ftcv", {}).get("choice"):
+    if results.get("ftcv", {}).get("choice"):  # written once every candidate is scored
         lines += _ftcv_markdown(results["ftcv"])
     st = results.get("inference_study")
     if st:
