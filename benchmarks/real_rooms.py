@@ -504,6 +504,8 @@ def _finetune_cv(args: argparse.Namespace, out: Path, zind: str, start: dict[str
     rooms = results["protocol"]["train_rooms"]
     if len(rooms) < 2:
         raise SystemExit(f"ftcv: cross-validation needs two training rooms or more, got {rooms}")
+    state.update(recipes={r: FT_RECIPES[r] for r in recipes}, rooms=rooms, epochs=args.ft_epochs,
+                 from_arm=args.ft_from)
     cache = out / "pred-cache"
     folds = state.setdefault("folds", {})  # room -> recipe -> epoch -> score ("0": pre-trained)
     heldout = state.setdefault("heldout", {})  # recipe -> epoch -> held-out score
@@ -552,10 +554,6 @@ def _finetune_cv(args: argparse.Namespace, out: Path, zind: str, start: dict[str
                 ck = run("all", zind, recipe, k)
                 got[str(k)] = _score(ck["initial"], ck["refine"], zind, cache, args.width)
                 save()
-    state["recipes"] = {r: FT_RECIPES[r] for r in recipes}
-    state["rooms"] = rooms
-    state["epochs"] = args.ft_epochs
-    state["from_arm"] = args.ft_from
     chosen = heldout[best[0]][str(best[1])]
     print(f"[ftcv] chose {best} (cv 2D IoU {100 * cv[f'{best[0]}@{best[1]}']:.1f} %); held-out merged "
           f"{100 * chosen['iou2d']:.1f} % against {100 * heldout['pretrained']['0']['iou2d']:.1f} % pre-trained",
