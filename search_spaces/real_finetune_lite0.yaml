@@ -9,13 +9,19 @@ description: >
   refine.init_checkpoint=...), train on the training rooms of the ZInD sample's by-room
   split (split_seed=2: rooms 01, 02, 05, 07), validate on room 08 and test (test: true) on the
   held-out room 06. Room 08 has no wall beyond 5 m, so the refinement stage's best.pt falls
-  back to depth_err_mean (select_fallback). The sweep space is the encoder's rate.
+  back to depth_err_mean (select_fallback). One validation panorama cannot choose a
+  fine-tuning recipe, so the recipe and its length were chosen by leave-one-room-out
+  cross-validation on the four training rooms (benchmarks/real_rooms.py --arms ftcv,
+  docs/results.md): of lr 1e-4, lr 1e-4 with the encoder at 0.1 and frozen batch norm, and
+  lr 1e-5, for 0-3 epochs, it chose the second for one epoch (2D IoU of the left-out rooms
+  45.7 % against 44.9 % without fine-tuning; longer lost: 45.3 % at 2 epochs, 44.6 % at 3).
+  The sweep space is the encoder's rate.
 trial:
   shared:
     data: "zind:../shared/data/zind_sample,selection=all,require_flat_ceiling=false,val_fraction=0.15,test_fraction=0.35,split_seed=2"
     width: 512
     model: {backbone: efficientnet-lite0, compression: cphc, rnn_hidden: 128, rnn_layers: 1}
-    optim: {epochs: 8, batch_size: 2, lr: 0.0001, encoder_lr_mult: 0.1, freeze_encoder_bn: true}
+    optim: {epochs: 1, batch_size: 2, lr: 0.0001, encoder_lr_mult: 0.1, freeze_encoder_bn: true}
     augment: {photometric: true}
     select_fallback: depth_err_mean
     workers: 0
