@@ -774,6 +774,9 @@ def sweep_report(sweep_dir: Path, cmd: str = SWEEP_CMD) -> str:
         return f"The far-wall sweep has not finished (`{cmd}`; no {summary_path.name} in {sweep_dir})."
     summary = json.loads(summary_path.read_text())
     best = summary.get("best_trial_id")
+    search_p = sweep_dir / "trials" / str(best) / "merge_search.json"
+    if "objective" not in summary and search_p.is_file():  # the objective the trials' merges were chosen on
+        summary["objective"] = json.loads(search_p.read_text()).get("objective")
     lines = [f"`{cmd}` ({summary.get('n_trials')} trials, {summary.get('n_errored')} errored, "
              f"{summary.get('stage_trainings')} stage trainings, {summary.get('wall_s', 0) / 60:.0f} min); MLflow "
              f"experiment `{summary.get('experiment')}`, the best trial chosen on validation "
@@ -822,7 +825,8 @@ def sweep_report(sweep_dir: Path, cmd: str = SWEEP_CMD) -> str:
                   "| Model | 1 | 2 | 3 | 4 | 5 | 2D IoU (%) | minus initial (points) |",
                   "|---|---:|---:|---:|---:|---:|---:|---:|"]
         for key, label in (("initial", "Initial stage"), ("refine", "Refinement stage"),
-                           ("merged", f"Merged, the trial's policy ({_policy_text(z['policy'])})"),
+                           ("merged", f"Merged, the trial's policy ({z['policy']['u_threshold']:.2f} m / "
+                                      f"{z['policy']['distance_threshold']:.2f} m)"),
                            ("merged_paper", "Merged, paper 0.2 m / 5 m")):
             if key in z:
                 r = z[key]

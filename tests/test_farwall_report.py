@@ -159,7 +159,7 @@ def test_sweep_report_prints_the_champion_on_the_held_out_real_rooms(farwall, tm
          "policy": {"u_threshold": 0.74, "distance_threshold": 0.57}}
     (trial / farwall.SWEEP_ZIND).write_text(json.dumps(z))
     text = farwall.sweep_report(sweep, "u2rle sweep X")
-    assert "| Merged, the trial's policy (0.74 / 0.57) | 0.35 | 0.35 | 0.35 | 0.35 | 0.35 | 47.5 | -2.5 |" in text
+    assert "| Merged, the trial's policy (0.74 m / 0.57 m) | 0.35 | 0.35 | 0.35 | 0.35 | 0.35 | 47.5 | -2.5 |" in text
     assert "| Merged, paper 0.2 m / 5 m | 0.30 | 0.30 | 0.30 | 0.30 | 0.30 | 50.5 | +0.5 |" in text
     assert "`u2rle sweep X` (1 trials" in text
     (trial / farwall.SWEEP_ZIND).unlink()
