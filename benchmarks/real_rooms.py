@@ -505,7 +505,7 @@ def _finetune_cv(args: argparse.Namespace, out: Path, zind: str, start: dict[str
     if len(rooms) < 2:
         raise SystemExit(f"ftcv: cross-validation needs two training rooms or more, got {rooms}")
     state.update(recipes={r: FT_RECIPES[r] for r in recipes}, rooms=rooms, epochs=args.ft_epochs,
-                 from_arm=args.ft_from)
+                 from_arm=args.ft_from, batch=args.ft_batch)
     cache = out / "pred-cache"
     folds = state.setdefault("folds", {})  # room -> recipe -> epoch -> score ("0": pre-trained)
     heldout = state.setdefault("heldout", {})  # recipe -> epoch -> held-out score
@@ -567,7 +567,8 @@ def _ftcv_markdown(st: dict[str, Any]) -> list[str]:
     ch = st["choice"]
     short = [r.rsplit("/", 1)[-1] for r in rooms]
     lines = ["", f"Fine-tuning chosen by leave-one-room-out cross-validation on the training rooms "
-             f"({', '.join(short)}), from the {st['from_arm']} arm's last models, batch 2, photometric augmentation; "
+             f"({', '.join(short)}), from the {st['from_arm']} arm's last models, batch {st.get('batch', 2)}, "
+             "photometric augmentation; "
              f"rule: {ch['rule']}. Chosen: **{ch['recipe']}, {ch['epochs']} epoch(s)**. The held-out columns are "
              "reported, never used to choose:", "",
              "| recipe | epochs | CV: mean left-out room 2D IoU % | " + " | ".join(f"{r} %" for r in short)
@@ -825,7 +826,7 @@ def _markdown(results: dict[str, Any]) -> str:
                          f"| {100 * r['merged_frac_searched']:.0f} % | {100 * r['iou2d_searched']:.1f} "
                          f"| {100 * r['iou2d_paper']:.1f} | {100 * r['iou2d_initial']:.1f} "
                          f"| {100 * r['iou2d_refine']:.1f} | {r['depth_err_1_4m_searched']:.3f} |")
-    if results.get("ftcv", {}).get("choice"):  # written once every candidate is scored
+    if results.get("ftcv", {}).get("choice"):  # written once every left-out room is scored
         lines += _ftcv_markdown(results["ftcv"])
     st = results.get("inference_study")
     if st:
