@@ -117,8 +117,10 @@ def _stage_cfg(stage: str, data: str, args: argparse.Namespace, epochs: int, lr:
     }, f"real_rooms {stage}")
 
 
-def _score(init: Path, ref: Path, zind: str, cache: Path, width: int) -> dict[str, float]:
-    pset = cached_predictions(init, ref, zind, "test", cache, width=width, batch_size=4)
+def _score(init: Path, ref: Path, zind: str, cache: Path, width: int, split: str = "test") -> dict[str, float]:
+    """Both stages and their merge (paper policy) on a split of ``zind`` (the held-out rooms
+    by default)."""
+    pset = cached_predictions(init, ref, zind, split, cache, width=width, batch_size=4)
     rows = evaluate_predictions(pset, POLICY)
     return {"iou2d": float(rows["merged"]["iou2d"]), "iou2d_initial": float(rows["initial"]["iou2d"]),
             "iou2d_refine": float(rows["refine"]["iou2d"]), "depth_err_1_4m": _depth_1_4(pset, POLICY),
@@ -519,12 +521,8 @@ def _finetune_cv(args: argparse.Namespace, out: Path, zind: str, start: dict[str
             ck[stage] = train(cfg, out / "ftcv" / tag / recipe / stage, progress=False, resume=True).last_checkpoint
         return ck
 
-    def room_score(ck: dict[str, Path], room: str) -> dict[str, float]:
-        pset = cached_predictions(ck["initial"], ck["refine"], f"{zind},rooms={room}", "train", cache,
-                                  width=args.width, batch_size=4)
-        rows = evaluate_predictions(pset, POLICY)
-        return {"iou2d": float(rows["merged"]["iou2d"]), "depth_err_1_4m": _depth_1_4(pset, POLICY),
-                "n_panos": int(len(pset.gt_depth_m))}
+    def room_score(ck: dict[str, Path], room: str) -> dict[str, float]:  # a training room, left out
+        return _score(ck["initial"], ck["refine"], f"{zind},rooms={room}", cache, args.width, split="train")
 
     for room in rooms:
         tag = "fold-" + room.rsplit("/", 1)[-1]
