@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 import os
 import sys
 import time
@@ -183,6 +184,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--inference-study", metavar="ARM",
                     help="score ARM's last models with test-time augmentation and with the fitted floor plan "
                          "(thresholds searched on the training rooms)")
+    ap.add_argument("--diagnose", metavar="ARM",
+                    help="where ARM's last models err on the held-out rooms, panorama by panorama (signed boundary "
+                         "bias, doorway columns, floor-ceiling agreement): write diagnose_ARM.json and "
+                         "diagnose_ARM.md into --out, and stop")
     ap.add_argument("--figures", type=int, default=0, metavar="K",
                     help="after training (or with --report-only): the floor lines of the first K held-out "
                          "panoramas against their annotation (floor_lines.png, no image pixels), and "
@@ -198,6 +203,13 @@ def main(argv: list[str] | None = None) -> int:
         (args.out / "compare.md").write_text(_compare_markdown(runs, args.compare))
         _compare_plot(runs, args.out / "compare_iou_vs_samples.png")
         print(f"wrote {args.out / 'compare.md'} and {args.out / 'compare_iou_vs_samples.png'}")
+        return 0
+    if args.diagnose:
+        d = _diagnose(args.out, f"zind:{args.zind},{ZIND_OPTIONS}", args.width, args.diagnose)
+        (args.out / f"diagnose_{args.diagnose}.json").write_text(json.dumps(d, indent=1))
+        md = "\n".join(_diagnosis_markdown(d)) + "\n"
+        (args.out / f"diagnose_{args.diagnose}.md").write_text(md)
+        print(md)
         return 0
     if args.report_only:
         results = json.loads((args.out / "results.json").read_text())
@@ -468,6 +480,125 @@ def _inference_study(out: Path, zind: str, width: int, arm: str) -> dict[str, An
             rows["polygon"][f"{name}: {variant}"] = float(np.mean(ious))
     print(f"[inference study] {rows}", flush=True)
     return rows
+
+
+def _span_columns(a: np.ndarray, b: np.ndarray, width: int) -> np.ndarray:
+    """Boolean ``(width,)``: the columns whose centre ray passes through the wall segment
+    ``a``-``b`` (floor-plane metres, camera at the origin; the shorter arc between its ends)."""
+    from u2rle.geometry import column_lons, xy_to_lon
+
+    def wrap(x):
+        return (np.asarray(x) + np.pi) % (2 * np.pi) - np.pi
+
+    la, lb = xy_to_lon(np.asarray(a, np.float64)), xy_to_lon(np.asarray(b, np.float64))
+    d = float(wrap(lb - la))
+    t = wrap(column_lons(width) - la) * (1.0 if d >= 0 else -1.0)
+    return (t >= 0) & (t <= abs(d))
+
+
+DIAGNOSIS_KEYS = ("iou2d_initial", "iou2d_refine", "iou2d_merged", "iou2d_merged_doorways_right", "doorway_share",
+                  "floor_bias_deg_initial", "floor_bias_deg_refine", "floor_abs_err_deg_initial",
+                  "floor_abs_err_deg_refine", "ceil_bias_deg_initial", "depth_err_merged_doorways",
+                  "depth_err_merged_other", "ceiling_height_ratio_initial")
+
+
+def _diagnosis(pset, doorways: list[list[tuple[np.ndarray, np.ndarray]]], policy: MergePolicy) -> dict[str, Any]:
+    """Where a prediction set's error lies, panorama by panorama.
+
+    ``doorways[i]``: the annotated doors and openings of panorama ``i`` as wall segments.
+    Per panorama: 2D IoU of each stage and of the merge (``policy``); the merge's 2D IoU
+    with the doorway columns replaced by the annotated boundary (what getting the doorways
+    right would buy); the doorways' share of the columns; the signed and absolute floor
+    boundary error in degrees (positive: the boundary is drawn above the annotated one, the
+    wall too far); the merge's depth error in and outside the doorway columns; and the
+    ceiling height the initial stage's floor and ceiling boundaries agree on (median over
+    columns of ``h + d_floor tan(lat_ceil)``) over the annotated one.
+    """
+    from u2rle.geometry import floor_lat_to_depth
+    from u2rle.metrics import iou_2d, star_polygon
+
+    h = pset.camera_height_m
+    merged, _ = policy.apply(pset.init_floor_lat, pset.ref_floor_lat, pset.init_sigma_lat, h[:, None])
+    rows = []
+    for i, name in enumerate(pset.names):
+        v = pset.valid[i]
+        door = np.zeros(pset.width, bool)
+        for a, b in doorways[i]:
+            door |= _span_columns(a, b, pset.width)
+        gt = pset.gt_polygons[i]
+
+        def iou(lat):
+            return float(iou_2d(star_polygon(lat, h[i]), gt))
+
+        def deg(x):
+            return float(np.degrees(x))
+
+        e_init = pset.init_floor_lat[i] - pset.gt_floor_lat[i]
+        e_ref = pset.ref_floor_lat[i] - pset.gt_floor_lat[i]
+        derr = np.abs(floor_lat_to_depth(merged[i], h[i]) - pset.gt_depth_m[i])
+        d_floor = floor_lat_to_depth(pset.init_floor_lat[i], h[i])
+        ceil = pset.init_ceil_lat[i] if pset.init_ceil_lat is not None else np.full(pset.width, np.nan)
+        h_ceil = np.nanmedian(np.where(v & (ceil > 0), h[i] + d_floor * np.tan(np.clip(ceil, 1e-6, None)), np.nan))
+        rows.append({
+            "name": str(name),
+            "iou2d_initial": iou(pset.init_floor_lat[i]), "iou2d_refine": iou(pset.ref_floor_lat[i]),
+            "iou2d_merged": iou(merged[i]),
+            "iou2d_merged_doorways_right": iou(np.where(door, pset.gt_floor_lat[i], merged[i])),
+            "doorway_share": float(door.mean()),
+            "floor_bias_deg_initial": deg(e_init[v].mean()), "floor_bias_deg_refine": deg(e_ref[v].mean()),
+            "floor_abs_err_deg_initial": deg(np.abs(e_init[v]).mean()),
+            "floor_abs_err_deg_refine": deg(np.abs(e_ref[v]).mean()),
+            "ceil_bias_deg_initial": deg((ceil - pset.gt_ceil_lat[i])[v].mean()),
+            "depth_err_merged_doorways": float(derr[v & door].mean()) if (v & door).any() else math.nan,
+            "depth_err_merged_other": float(derr[v & ~door].mean()) if (v & ~door).any() else math.nan,
+            "ceiling_height_ratio_initial": float(h_ceil / pset.ceiling_height_m[i]),
+        })
+    mean = {k: float(np.nanmean([r[k] for r in rows])) for k in DIAGNOSIS_KEYS}
+    return {"policy": policy.to_dict(), "panoramas": rows, "mean": mean}
+
+
+def _diagnose(out: Path, zind: str, width: int, arm: str) -> dict[str, Any]:
+    """:func:`_diagnosis` of ARM's last models on the held-out rooms (paper policy)."""
+    from u2rle.data.appearance import zind_wall_features
+
+    ck = _last_pt(out, arm)
+    missing = [str(p) for p in ck.values() if not p.is_file()]
+    if missing:
+        raise FileNotFoundError(f"--diagnose {arm}: no checkpoint {', '.join(missing)}")
+    pset = cached_predictions(ck["initial"], ck["refine"], zind, "test", out / "pred-cache", width=width, batch_size=4)
+    samples = {s.name: s for s in open_spec(zind, split="test")}
+    doorways = []
+    for name in pset.names:
+        feats = zind_wall_features(samples[str(name)], kinds=("doors", "openings"))
+        doorways.append([(a, b) for kind in feats.values() for a, b, _, _ in kind])
+    res = {"arm": arm, "checkpoints": {k: str(v) for k, v in ck.items()}, **_diagnosis(pset, doorways, POLICY)}
+    return res
+
+
+def _diagnosis_markdown(d: dict[str, Any]) -> list[str]:
+    cols = [("2D IoU initial %", "iou2d_initial", 100, 1), ("refine %", "iou2d_refine", 100, 1),
+            ("merged %", "iou2d_merged", 100, 1), ("merged, doorways right %", "iou2d_merged_doorways_right", 100, 1),
+            ("doorway columns %", "doorway_share", 100, 0),
+            ("floor bias initial / refine (deg)", ("floor_bias_deg_initial", "floor_bias_deg_refine"), 1, 1),
+            ("floor abs err initial / refine (deg)", ("floor_abs_err_deg_initial", "floor_abs_err_deg_refine"), 1, 1),
+            ("ceiling bias initial (deg)", "ceil_bias_deg_initial", 1, 1),
+            ("depth err merged, doorways / elsewhere (m)", ("depth_err_merged_doorways", "depth_err_merged_other"), 1, 2),
+            ("ceiling height from floor + ceiling / annotated", "ceiling_height_ratio_initial", 1, 2)]
+
+    def cell(r, key, scale, digits):
+        keys = key if isinstance(key, tuple) else (key,)
+        return " / ".join(f"{r[k] * scale:.{digits}f}" for k in keys)
+
+    p = d["policy"]
+    lines = [f"Where the error lies: the `{d['arm']}` arm's last models on the held-out panoramas, merged with "
+             f"{p['u_threshold']:g} m / {p['distance_threshold']:g} m. Floor bias: the mean signed error of the floor "
+             "boundary's latitude (positive: drawn above the annotation, the wall too far). Doorways: the columns "
+             "through annotated doors and openings.", "",
+             "| panorama | " + " | ".join(c[0] for c in cols) + " |", "|---|" + "---:|" * len(cols)]
+    for r in d["panoramas"] + [{"name": "**mean**", **d["mean"]}]:
+        lines.append(f"| {r['name'].split('partial_')[-1] if r['name'] != '**mean**' else r['name']} | "
+                     + " | ".join(cell(r, c[1], c[2], c[3]) for c in cols) + " |")
+    return lines
 
 
 FTCV_RULE = ("highest mean over the training rooms of the left-out room's merged 2D IoU (leave-one-room-out; "

@@ -129,3 +129,58 @@ def test_ftcv_markdown_marks_the_choice_and_prints_every_candidate(rr):
     text = "\n".join(rr._ftcv_markdown(st))
     assert "| x (chosen) | 1 | 60.0 | 60.0 | 60.0 | 45.0 |" in text
     assert "| pretrained | 0 | 50.0 | 50.0 | 50.0 | 50.0 |" in text
+
+
+def test_span_columns_are_the_rays_through_a_wall_segment(rr):
+    import numpy as np
+
+    # the wall ahead (y = 2, x from -2 to 2) spans longitudes -45..45 degrees: 16 of 64 columns
+    front = rr._span_columns(np.array([-2.0, 2.0]), np.array([2.0, 2.0]), 64)
+    assert front.sum() == 16 and front[24:40].all()
+    # behind the camera the segment crosses the +-180 degree seam: the shorter arc, either order
+    back = rr._span_columns(np.array([2.0, -2.0]), np.array([-2.0, -2.0]), 64)
+    assert back.sum() == 16 and back[:8].all() and back[-8:].all()
+    np.testing.assert_array_equal(back, rr._span_columns(np.array([-2.0, -2.0]), np.array([2.0, -2.0]), 64))
+
+
+def test_diagnosis_of_a_room_drawn_a_quarter_too_big(rr):
+    """A 4 m square, camera in the middle: the initial stage draws every wall 1.25x too far
+    with the right ceiling line, the refinement stage is exact, the front wall is a doorway."""
+    import numpy as np
+
+    from u2rle import geometry
+    from u2rle.merge import MergePolicy
+    from u2rle.predictions import PredictionSet
+
+    w, h, hc = 64, 1.5, 2.5
+    square = np.array([[-2.0, -2.0], [2.0, -2.0], [2.0, 2.0], [-2.0, 2.0]])
+    gt_floor, gt_ceil, gt_depth = geometry.polygon_columns(square, w, h, hc)
+    pset = PredictionSet(
+        names=["p"], width=w, camera_height_m=[h], ceiling_height_m=[hc], gt_floor_lat=gt_floor[None],
+        gt_ceil_lat=gt_ceil[None], gt_depth_m=gt_depth[None], valid=np.ones((1, w), bool), gt_polygons=[square],
+        init_floor_lat=-np.arctan2(h, 1.25 * gt_depth)[None], init_sigma_lat=np.zeros((1, w)),
+        init_ceil_lat=gt_ceil[None], ref_floor_lat=gt_floor[None])
+    door = [(np.array([-2.0, 2.0]), np.array([2.0, 2.0]))]
+    d = rr._diagnosis(pset, [door], MergePolicy())  # sigma 0: the paper's merge keeps the initial stage
+    r = d["panoramas"][0]
+    assert r["iou2d_merged"] == r["iou2d_initial"]
+    assert abs(r["iou2d_initial"] - 1 / 1.25 ** 2) < 0.01  # a square 1.25x too big: IoU 16 / 25
+    assert r["iou2d_refine"] > 0.99
+    # the doorway columns set right: the front quarter of the room becomes exact
+    assert r["iou2d_initial"] + 0.05 < r["iou2d_merged_doorways_right"] < r["iou2d_refine"]
+    assert r["doorway_share"] == 0.25
+    bias = np.degrees(np.mean(np.arctan2(h, gt_depth) - np.arctan2(h, 1.25 * gt_depth)))
+    assert r["floor_bias_deg_initial"] == pytest.approx(bias) and bias > 0
+    assert r["floor_abs_err_deg_initial"] == pytest.approx(bias) and r["floor_bias_deg_refine"] == 0
+    front = np.zeros(w, bool)
+    front[24:40] = True
+    assert r["depth_err_merged_doorways"] == pytest.approx(0.25 * gt_depth[front].mean())
+    assert r["depth_err_merged_other"] == pytest.approx(0.25 * gt_depth[~front].mean())
+    assert r["ceil_bias_deg_initial"] == 0
+    # floor 1.25x too far, ceiling line right: they agree on h + 1.25 (hc - h) = 2.75 m
+    assert r["ceiling_height_ratio_initial"] == pytest.approx((h + 1.25 * (hc - h)) / hc)
+    assert d["mean"]["doorway_share"] == 0.25
+    md = "\n".join(rr._diagnosis_markdown({"arm": "real", **d}))
+    row = (f"| p | {100 * r['iou2d_initial']:.1f} | {100 * r['iou2d_refine']:.1f} | {100 * r['iou2d_merged']:.1f} | "
+           f"{100 * r['iou2d_merged_doorways_right']:.1f} | 25 | {bias:.1f} / 0.0 | {bias:.1f} / 0.0 | 0.0 |")
+    assert row in md and "| **mean** | " in md

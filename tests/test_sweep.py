@@ -300,6 +300,11 @@ def test_summary_json_written(tmp_path):
     (summary,) = list((tmp_path / "sweeps").glob("*/summary.json"))
     data = json.loads(summary.read_text())
     assert data["n_trials"] == 2 and data["n_errored"] == 0 and data["best_policy"]
+    # the objective the trials' merges were chosen on, as the space resolves it
+    from pipelines.space import load_space
+
+    space = load_space(ROOT / "search_spaces" / "debug.yaml")
+    assert (data["objective"], data["mode"]) == (space.objective().name, space.mode())
     _, runs = _runs(uri, "debug")
     assert {r.data.tags["u2rle.role"] for r in runs} == {"sweep", "trial"}
 

@@ -54,6 +54,7 @@ __all__ = [
     "CEIL_PX_PER_M",
     "AppearanceBank",
     "AppearanceLeak",
+    "zind_wall_features",
     "build_bank",
     "open_bank",
     "load_bank",
@@ -358,9 +359,14 @@ def bank_key(samples: Sequence[LayoutSample], params: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:24]
 
 
-def _zind_openings(sample: LayoutSample) -> dict[str, list[tuple[np.ndarray, np.ndarray, float, float]]]:
-    """ZInD ``layout_visible`` doors and windows of a sample: ``(a, b, z0, z1)`` in metres above the floor."""
-    out: dict[str, list] = {"doors": [], "windows": []}
+def zind_wall_features(
+    sample: LayoutSample, kinds: Sequence[str] = ("doors", "windows")
+) -> dict[str, list[tuple[np.ndarray, np.ndarray, float, float]]]:
+    """A ZInD sample's annotated ``doors``, ``windows`` and/or ``openings`` (wall-less gaps
+    into a neighbouring space), from the layout it was loaded with: per kind, ``(a, b, z0,
+    z1)``, the end points on the floor plane in metres (the sample's frame) and the heights
+    above the floor. Empty lists for a sample that is not from ZInD."""
+    out: dict[str, list] = {k: [] for k in kinds}
     pano = sample.meta.get("pano") if sample.meta else None
     if sample.image_path is None or not isinstance(pano, str):
         return out
@@ -375,7 +381,7 @@ def _zind_openings(sample: LayoutSample) -> dict[str, list[tuple[np.ndarray, np.
         return out
     layout = entry.get(sample.meta.get("geometry", "layout_visible")) or {}
     m = float(sample.meta["m_per_unit"])
-    for kind in ("doors", "windows"):
+    for kind in kinds:
         pts = np.asarray(layout.get(kind) or [], dtype=np.float64).reshape(-1, 2)
         for i in range(0, len(pts) - 2, 3):
             a, b, (zb, zt) = pts[i] * m, pts[i + 1] * m, pts[i + 2] * m
@@ -408,7 +414,7 @@ def _cut(sample: LayoutSample, bank: AppearanceBank) -> None:
     ce = plane_texture(img, poly, hc - hcam, CEIL_PX_PER_M, occ)
     if ce is not None:
         bank.ceilings.append(ce)
-    for kind, items in _zind_openings(sample).items():
+    for kind, items in zind_wall_features(sample).items():
         for a, b, z0, z1 in items:
             mid = 0.5 * (a + b)
             depth = geometry.raycast_depth(poly, geometry.xy_to_lon(mid[None]), occ)[0]
