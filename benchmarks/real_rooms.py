@@ -525,10 +525,9 @@ def _diagnosis(pset, doorways: list[list[tuple[np.ndarray, np.ndarray]]], policy
         door = np.zeros(pset.width, bool)
         for a, b in doorways[i]:
             door |= _span_columns(a, b, pset.width)
-        gt = pset.gt_polygons[i]
 
-        def iou(lat):
-            return float(iou_2d(star_polygon(lat, h[i]), gt))
+        def iou(lat, i=i):
+            return float(iou_2d(star_polygon(lat, h[i]), pset.gt_polygons[i]))
 
         def deg(x):
             return float(np.degrees(x))
@@ -580,9 +579,11 @@ def _diagnosis_markdown(d: dict[str, Any]) -> list[str]:
             ("merged %", "iou2d_merged", 100, 1), ("merged, doorways right %", "iou2d_merged_doorways_right", 100, 1),
             ("doorway columns %", "doorway_share", 100, 0),
             ("floor bias initial / refine (deg)", ("floor_bias_deg_initial", "floor_bias_deg_refine"), 1, 1),
-            ("floor abs err initial / refine (deg)", ("floor_abs_err_deg_initial", "floor_abs_err_deg_refine"), 1, 1),
+            ("floor abs err initial / refine (deg)",
+             ("floor_abs_err_deg_initial", "floor_abs_err_deg_refine"), 1, 1),
             ("ceiling bias initial (deg)", "ceil_bias_deg_initial", 1, 1),
-            ("depth err merged, doorways / elsewhere (m)", ("depth_err_merged_doorways", "depth_err_merged_other"), 1, 2),
+            ("depth err merged, doorways / elsewhere (m)",
+             ("depth_err_merged_doorways", "depth_err_merged_other"), 1, 2),
             ("ceiling height from floor + ceiling / annotated", "ceiling_height_ratio_initial", 1, 2)]
 
     def cell(r, key, scale, digits):

@@ -974,7 +974,8 @@ def run_sweep(
 
         stage_trainings = len(StageCache(_trial_storage(base)[1]).done_keys())
         summary = {"name": name, "experiment": experiment, "best_trial_id": best_trial_id, "model_uri": model_uri,
-                   "objective": objective.name, "mode": mode, "best_policy": best_policy, "best_metrics": best_metrics, "test_metrics": test_metrics,
+                   "objective": objective.name, "mode": mode,
+                   "best_policy": best_policy, "best_metrics": best_metrics, "test_metrics": test_metrics,
                    "n_trials": len(grid), "n_errored": n_errored, "stage_trainings": stage_trainings,
                    "wall_s": time.perf_counter() - t0}
         _save_sweep_file(sweep_loc, sweep_dir, "summary.json", summary)
