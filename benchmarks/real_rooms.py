@@ -165,6 +165,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="copies of the training rooms' real panoramas per epoch in the mix arm")
     ap.add_argument("--anneal-epochs", type=int, default=3,
                     help="epochs of the anneal arm (cosine decay from --lr to 0, from the real arm's end)")
+    ap.add_argument("--anneal-options", default="", metavar="K=V[,K=V]",
+                    help="synthetic options the anneal arm's rooms add to the real arm's (e.g. open_doors=0.7): "
+                         "the same rooms, drawn or rendered otherwise; pair it with a plain anneal arm of "
+                         "another --anneal-name to compare at one budget")
+    ap.add_argument("--anneal-name", default="anneal",
+                    help="name (and folder) of the anneal arm, to keep variants apart")
     ap.add_argument("--hires-width", type=int, default=1024, help="width of the hires arm (a refinement stage)")
     ap.add_argument("--hires-epochs", type=int, default=5,
                     help="epochs of the hires arm, cosine from --lr to 0 (from random weights)")
@@ -281,10 +287,13 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[{arm} epoch {k}] held-out {s}", flush=True)
     # anneal: the real arm's end cooled down on its own data; mix: the same on its data plus
     # --mix-repeat copies of the training rooms' real panoramas (never the held-out rooms)
-    anneal_data = {"anneal": specs["real"], "mix": f"{specs['real']} + {args.mix_repeat}*{zind}"}
-    for arm in ("anneal", "mix"):
-        if arm not in arms:
+    real_opts = specs["real"].replace(f"seed={args.seed},", f"seed={args.seed},{args.anneal_options},", 1) \
+        if args.anneal_options else specs["real"]
+    anneal_data = {"anneal": real_opts, "mix": f"{specs['real']} + {args.mix_repeat}*{zind}"}
+    for kind in ("anneal", "mix"):
+        if kind not in arms:
             continue
+        arm = args.anneal_name if kind == "anneal" else kind
         start = _last_pt(out, "real")
         if not all(p.is_file() for p in start.values()):
             print(f"{arm}: the real arm has not run; skipped", flush=True)
@@ -292,16 +301,19 @@ def main(argv: list[str] | None = None) -> int:
         real_epochs = _epochs_done(start["initial"])
         ck = {}
         for stage in ("initial", "refine"):
-            cfg = _stage_cfg(stage, anneal_data[arm], args, args.anneal_epochs, args.lr, args.batch,
+            data = anneal_data[kind]
+            if stage == "refine" and args.refine_far_frac is not None and kind == "anneal":  # the real arm's rooms
+                data = data.replace(f"seed={args.seed},", f"seed={args.seed},far_frac={args.refine_far_frac},", 1)
+            cfg = _stage_cfg(stage, data, args, args.anneal_epochs, args.lr, args.batch,
                              init=str(start[stage]), schedule="cosine")
             t0 = time.perf_counter()
             ck[stage] = train(cfg, out / arm / stage, progress=False, resume=True).last_checkpoint
             print(f"[{arm} {stage}] {time.perf_counter() - t0:.0f}s", flush=True)
         if (arm, args.anneal_epochs) not in done:
-            per_epoch = len(open_spec(anneal_data[arm], split="train"))
+            per_epoch = len(open_spec(anneal_data[kind], split="train"))
             s = _score(ck["initial"], ck["refine"], zind, out / "pred-cache", args.width)
             results["points"].append({"arm": arm, "epoch": args.anneal_epochs, "from_arm": "real",
-                                      "from_real_epoch": real_epochs, "data": anneal_data[arm],
+                                      "from_real_epoch": real_epochs, "data": anneal_data[kind],
                                       "samples_seen": 2 * (real_epochs * args.n + args.anneal_epochs * per_epoch),
                                       **s})
             save()

@@ -392,3 +392,49 @@ def test_export_horizonnet(tmp_path: Path):
     assert len(list((tmp_path / "img").iterdir())) == 2 and len(list((tmp_path / "label_cor").iterdir())) == 2
     with pytest.raises(ValueError):
         export(tmp_path, n=1, width=W, fmt="coco")
+
+
+def _doorway_columns(room, feature, width: int) -> np.ndarray:
+    """The columns (boolean, ``(width,)``) whose rays pass through a wall feature."""
+    p = room.polygon
+    a, b = p[feature.edge], p[(feature.edge + 1) % len(p)]
+    ends = np.array([a + feature.f0 * (b - a), a + feature.f1 * (b - a)])
+    la, lb = geometry.xy_to_lon(ends)
+    d = (lb - la + np.pi) % (2 * np.pi) - np.pi
+    t = ((geometry.column_lons(width) - la + np.pi) % (2 * np.pi) - np.pi) * np.sign(d)
+    return (t >= 0) & (t <= abs(d))
+
+
+def test_open_doors_open_only_the_doors_and_never_move_the_ground_truth():
+    shut = open_synthetic(n=16, seed=5, clutter="home", degrade=False)
+    none = open_synthetic(n=16, seed=5, clutter="home", degrade=False, open_doors=0.0)
+    ajar = open_synthetic(n=16, seed=5, clutter="home", degrade=False, open_doors=1.0)
+    opened = 0
+    for i in range(16):
+        (r0, m0), (rn, _), (r1, m1) = shut.room(i), none.room(i), ajar.room(i)
+        assert rn.features == r0.features  # open_doors=0 is the default room, draw for draw
+        assert none[i].render.key == shut[i].render.key and ajar[i].render.key != shut[i].render.key
+        assert np.array_equal(r1.polygon, r0.polygon) and r1.camera_height == r0.camera_height
+        assert np.array_equal(ajar[i].columns(128)[2], shut[i].columns(128)[2])
+        assert [b.kind for b in r1.boxes] == [b.kind for b in r0.boxes]
+        assert m1["n_doors"] == sum(f.kind == "glass_door" for f in r0.features)
+        assert m1["n_openings"] == m0["n_openings"] + sum(f.kind == "door" for f in r0.features)
+        doors = [(f0, f1) for f0, f1 in zip(r0.features, r1.features, strict=True) if f0.kind == "door"]
+        assert all(f1.kind == "opening" and f1.variant == 1 and (f1.f0, f1.f1, f1.z1) == (f0.f0, f0.f1, f0.z1)
+                   for f0, f1 in doors)
+        if not doors:
+            continue
+        # the pixels change inside the doorways only (the light comes from windows and lamps)
+        w = 256
+        diff = np.abs(ajar[i].load_image(w).astype(int) - shut[i].load_image(w).astype(int)).max(axis=(0, 2))
+        inside = np.zeros(w, bool)
+        for _, f1 in doors:
+            inside |= _doorway_columns(r1, f1, w)
+        grown = inside.copy()  # two columns of resampling either side of a doorway (and faint blur beyond)
+        for k in (-2, -1, 1, 2):
+            grown |= np.roll(inside, k)
+        assert diff[inside].max() > 40 and diff[~grown].max() <= 3  # a doorway shows another room
+        opened += 1
+    assert opened >= 8
+    with pytest.raises(ValueError, match="open_doors"):
+        open_synthetic(n=4, open_doors=1.5)

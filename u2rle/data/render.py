@@ -85,8 +85,10 @@ class WallFeature:
 
     ``f0 < f1`` are fractions along the edge (so they survive scaling), ``z0 < z1`` heights
     above the floor in metres. ``kind``: ``"door"``, ``"window"``, ``"glass_door"`` or
-    ``"opening"`` (a doorway into a dimmer room; the layout still closes across it) or
-    ``"picture"`` (a framed picture hanging on the wall).
+    ``"opening"`` (a doorway into a neighbouring room; the layout still closes across it)
+    or ``"picture"`` (a framed picture hanging on the wall). An opening's ``variant``: 0, a
+    dimmer room behind it; 1, an open door onto a room lit like this one (its floor
+    textured like a floor, brighter), as most doors of a lived-in home stand.
     """
 
     kind: str
@@ -749,11 +751,13 @@ def _picture(fh: int, fw: int, k: float, vals: np.ndarray, st: Style) -> np.ndar
 def _opening(
     room: Room, f: WallFeature, fh: int, fw: int, k: float, col_f: np.ndarray, vals: np.ndarray
 ) -> np.ndarray:
-    """A doorway into a dimmer room: its floor, its far wall and a casing, ``(fh, fw, 4)`` uint8.
+    """A doorway into a neighbouring room: its floor, its far wall and a casing, ``(fh, fw, 4)`` uint8.
 
     The far room's floor line is drawn where a wall ``depth`` metres behind the opening
     would appear from the camera: ``z = h_cam * depth / (d + depth)`` on the opening's plane,
-    ``d`` the camera's distance to it.
+    ``d`` the camera's distance to it. Variant 0 is a dimmer room; variant 1 (an open door)
+    a room about as bright as this one, whose floor carries a texture that recedes (its
+    grain finer towards the far wall) and whose far wall meets it at a baseboard.
     """
     st = room.style
     poly = room.polygon
@@ -762,14 +766,25 @@ def _opening(
     depth = 1.5 + 3.0 * float(vals[2])
     z_line = room.camera_height * depth / (d + depth)
     z = f.z1 - (np.arange(fh) + 0.5) / k  # heights of the rows
-    dim = 0.45 + 0.35 * float(vals[3])
+    lit = f.variant == 1
+    dim = (0.75 + 0.4 * float(vals[3])) if lit else (0.45 + 0.35 * float(vals[3]))
     far_floor = (z < z_line)[:, None]
     # far floor darkens with distance (towards the line), the far wall is lit from the side
     floor_grey = dim * (0.75 + 0.25 * np.clip(1.0 - z / max(z_line, 1e-3), 0, 1))
     wall_grey = dim * (0.9 + 0.2 * np.linspace(0.0, 1.0, fw))[None, :] * np.ones((fh, 1))
+    floor_g = np.broadcast_to(floor_grey[:, None], (fh, fw)).astype(np.float32)
+    if lit:
+        # a receding texture: horizontal bands (planks, carpet rows) whose spacing shrinks
+        # with the ground distance behind the opening, and a baseboard under the far wall
+        # a row at height z of the opening plane sees the floor d h / (h - z) from the camera
+        ground = d * room.camera_height / np.maximum(room.camera_height - z, 1e-3) - d
+        phase = 2 * np.pi * (ground / (0.12 + 0.1 * float(vals[4])) + float(vals[5]))
+        floor_g = floor_g * (1.0 + 0.06 * np.sin(phase)[:, None]).astype(np.float32)
+        base = (z >= z_line) & (z < z_line + 0.08 * d / (d + depth))  # 8 cm at the far wall
+        wall_grey = np.where(base[:, None], wall_grey * 1.12, wall_grey)
     img = np.where(
         far_floor[..., None],
-        _colour_u8(np.broadcast_to(floor_grey[:, None], (fh, fw)), _bgr(st.floor_rgb, st)),
+        _colour_u8(floor_g, _bgr(st.floor_rgb, st)),
         _colour_u8(wall_grey, _bgr(st.wall_rgb, st)),
     )
     line = int(np.clip(np.searchsorted(-z, -z_line), 0, fh - 1))

@@ -400,6 +400,17 @@ def _features(
     return tuple(out)
 
 
+def _open_some_doors(rng: np.random.Generator, features: tuple[WallFeature, ...],
+                     share: float) -> tuple[WallFeature, ...]:
+    """Each door open with probability ``share``: an opening (variant 1, a lit room behind
+    it) in the door's place, the same width and height. In the unfurnished homes of ZInD
+    most doors stand open, and the floor of the next room shows through them; the layout
+    closes across the doorway, as its annotators draw it."""
+    draws = rng.random(len(features))
+    return tuple(replace(f, kind="opening", variant=1) if f.kind == "door" and u < share else f
+                 for f, u in zip(features, draws, strict=True))
+
+
 _FURNITURE = {  # kind: (width, depth, height) ranges in metres, and relative frequency
     "sofa": ((1.5, 2.4), (0.8, 1.0), (0.7, 0.9), 0.22),
     "bed": ((1.3, 2.0), (1.9, 2.2), (0.45, 0.65), 0.14),
@@ -641,6 +652,7 @@ def generate_room(
     room_types: Sequence[str] | None = None,
     appearance: BankRef | None = None,
     clutter: str = "basic",
+    open_doors: float = 0.0,
 ) -> tuple[Room, dict[str, Any]]:
     """Draw one room from ``rng``: a :class:`~u2rle.data.render.Room` and its metadata.
 
@@ -649,6 +661,8 @@ def generate_room(
     With ``appearance``, a fifth child draws the real textures (:class:`RealLook`), so a
     room's geometry does not depend on the bank. ``clutter="home"`` adds what furnished
     homes hold (:func:`_home_clutter`, ceiling fans, brighter windows) from a sixth child.
+    ``open_doors``: the share of doors that stand open onto a lit neighbouring room
+    (:func:`_open_some_doors`, a seventh child), the layout closing across the doorway.
     """
     if clutter not in CLUTTER:
         raise ValueError(f"unknown clutter {clutter!r}; choose one of {', '.join(CLUTTER)}")
@@ -656,6 +670,7 @@ def generate_room(
     geo, feat, furn, look = rng.spawn(4)
     (real_rng,) = rng.spawn(1)
     (home_rng,) = rng.spawn(1)
+    (door_rng,) = rng.spawn(1)
     types = list(room_types) if room_types else list(ROOM_TYPES)
     p = np.array([prof.mix[t] for t in types])
     room_type = str(geo.choice(types, p=p / p.sum()))
@@ -674,6 +689,8 @@ def generate_room(
     angle = float(geo.uniform(-np.pi, np.pi))
 
     features = _features(feat, pts, hc, room_type)
+    if open_doors > 0:
+        features = _open_some_doors(door_rng, features, open_doors)
     boxes = _furniture(furn, pts, shape, cam, features, hc, room_type == "open_space")
     lamps = _lamps(furn, shape, room_type == "open_space")
     style = random_style(look)
@@ -802,12 +819,14 @@ class SyntheticDataset(SampleList):
         appearance_rooms: tuple[str, ...] = (),
         camera: str = "basic",
         clutter: str = "basic",
+        open_doors: float = 0.0,
     ) -> None:
         extra = f" appearance={appearance.key} ratio={appearance.ratio}" if appearance else ""
         super().__init__((), description=f"synthetic {profile} {split} seed={seed}{extra}"
-                         + (f" far_frac={far_frac:g}" if far_frac else ""))
+                         + (f" far_frac={far_frac:g}" if far_frac else "")
+                         + (f" open_doors={open_doors:g}" if open_doors else ""))
         self.appearance, self.appearance_rooms, self.camera = appearance, appearance_rooms, camera
-        self.clutter = clutter
+        self.clutter, self.open_doors = clutter, float(open_doors)
         self.n, self.seed, self.profile, self.split = n, seed, profile, split
         self.far_frac = float(far_frac)
         self.stream = STREAMS[split]
@@ -837,7 +856,7 @@ class SyntheticDataset(SampleList):
         if hit is None:
             rng = np.random.default_rng([self.seed, self.stream, index])
             hit = generate_room(rng, self.room_profile(index), self.furniture, self.room_types, self.appearance,
-                                self.clutter)
+                                self.clutter, self.open_doors)
             if len(self._rooms) >= ROOM_CACHE_SIZE:
                 self._rooms.pop(next(iter(self._rooms)))
             self._rooms[index] = hit
@@ -878,6 +897,8 @@ class SyntheticDataset(SampleList):
             params["camera"] = self.camera
         if self.clutter != "basic":
             params["clutter"] = self.clutter
+        if self.open_doors:
+            params["open_doors"] = self.open_doors
         key = json.dumps(params, sort_keys=True)
         meta.update(split=self.split, index=i, seed=self.seed)
         return LayoutSample(
@@ -912,6 +933,7 @@ def open_synthetic(
     holdout: str | None = None,
     camera: str = "basic",
     clutter: str = "basic",
+    open_doors: float = 0.0,
 ) -> SyntheticDataset:
     """The synthetic dataset (lazy).
 
@@ -947,6 +969,9 @@ def open_synthetic(
         clutter: ``"basic"`` (the furniture above) or ``"home"`` (plus kitchen runs and
             islands, sofas, beds, tables, shelves, rugs, pictures, ceiling fans and brighter
             windows; ground truth unchanged). Needs ``furniture=True``.
+        open_doors: the share of doors that stand open onto a lit neighbouring room, its
+            floor showing through the doorway (0, the default: every door closed); the
+            layout closes across the doorway.
     """
     if not isinstance(n, (int, np.integer)) or n < 0:
         raise ValueError(f"n must be a non-negative integer, got {n!r}")
@@ -971,6 +996,8 @@ def open_synthetic(
         raise ValueError(f"unknown clutter {clutter!r}; choose one of {', '.join(CLUTTER)}")
     if camera not in ("basic", "real"):
         raise ValueError(f"camera must be 'basic' or 'real', got {camera!r}")
+    if isinstance(open_doors, bool) or not isinstance(open_doors, (int, float)) or not 0.0 <= open_doors <= 1.0:
+        raise ValueError(f"open_doors must be a number in [0, 1], got {open_doors!r}")
     ref, bank_rooms = None, ()
     if appearance is not None:
         ref, bank_rooms = _bank_ref(appearance, appearance_ratio, appearance_split, appearance_rooms,
@@ -991,6 +1018,7 @@ def open_synthetic(
         bank_rooms,
         camera,
         clutter,
+        float(open_doors),
     )
 
 
