@@ -564,7 +564,11 @@ def _diagnosis(pset, doorways: list[list[tuple[np.ndarray, np.ndarray]]], policy
             "depth_err_merged_other": float(derr[v & ~door].mean()) if (v & ~door).any() else math.nan,
             "ceiling_height_ratio_initial": float(h_ceil / pset.ceiling_height_m[i]),
         })
-    mean = {k: float(np.nanmean([r[k] for r in rows])) for k in DIAGNOSIS_KEYS}
+    def nanmean(x: list[float]) -> float:
+        x = [v for v in x if not math.isnan(v)]
+        return float(np.mean(x)) if x else math.nan
+
+    mean = {k: nanmean([r[k] for r in rows]) for k in DIAGNOSIS_KEYS}
     return {"policy": policy.to_dict(), "panoramas": rows, "mean": mean}
 
 
@@ -583,6 +587,13 @@ def _diagnose(out: Path, zind: str, width: int, arm: str) -> dict[str, Any]:
         feats = zind_wall_features(samples[str(name)], kinds=("doors", "openings"))
         doorways.append([(a, b) for kind in feats.values() for a, b, _, _ in kind])
     res = {"arm": arm, "checkpoints": {k: str(v) for k, v in ck.items()}, **_diagnosis(pset, doorways, POLICY)}
+    # the same measures on the synthetic rooms the initial stage validated on: the gap to real images
+    import torch
+
+    synth = torch.load(ck["initial"], map_location="cpu", weights_only=True)["config"]["data"]
+    ps = cached_predictions(ck["initial"], ck["refine"], synth, "val", out / "pred-cache", width=width, batch_size=4)
+    res["synthetic_val"] = {"data": synth, "n_panoramas": len(ps),
+                            "mean": _diagnosis(ps, [[] for _ in range(len(ps))], POLICY)["mean"]}
     return res
 
 
@@ -600,7 +611,7 @@ def _diagnosis_markdown(d: dict[str, Any]) -> list[str]:
 
     def cell(r, key, scale, digits):
         keys = key if isinstance(key, tuple) else (key,)
-        return " / ".join(f"{r[k] * scale:.{digits}f}" for k in keys)
+        return " / ".join("–" if math.isnan(r[k]) else f"{r[k] * scale:.{digits}f}" for k in keys)
 
     p = d["policy"]
     lines = [f"Where the error lies: the `{d['arm']}` arm's last models on the held-out panoramas, merged with "
@@ -608,9 +619,13 @@ def _diagnosis_markdown(d: dict[str, Any]) -> list[str]:
              "boundary's latitude (positive: drawn above the annotation, the wall too far). Doorways: the columns "
              "through annotated doors and openings.", "",
              "| panorama | " + " | ".join(c[0] for c in cols) + " |", "|---|" + "---:|" * len(cols)]
-    for r in d["panoramas"] + [{"name": "**mean**", **d["mean"]}]:
-        lines.append(f"| {r['name'].split('partial_')[-1] if r['name'] != '**mean**' else r['name']} | "
-                     + " | ".join(cell(r, c[1], c[2], c[3]) for c in cols) + " |")
+    extra = [{"name": "**mean**", **d["mean"]}]
+    if "synthetic_val" in d:
+        sv = d["synthetic_val"]
+        extra.append({"name": f"mean, {sv['n_panoramas']} synthetic validation rooms", **sv["mean"]})
+    for r in d["panoramas"] + extra:
+        name = r["name"].split("partial_")[-1] if r in d["panoramas"] else r["name"]
+        lines.append(f"| {name} | " + " | ".join(cell(r, c[1], c[2], c[3]) for c in cols) + " |")
     return lines
 
 

@@ -146,6 +146,8 @@ def test_span_columns_are_the_rays_through_a_wall_segment(rr):
 def test_diagnosis_of_a_room_drawn_a_quarter_too_big(rr):
     """A 4 m square, camera in the middle: the initial stage draws every wall 1.25x too far
     with the right ceiling line, the refinement stage is exact, the front wall is a doorway."""
+    import math
+
     import numpy as np
 
     from u2rle import geometry
@@ -184,3 +186,8 @@ def test_diagnosis_of_a_room_drawn_a_quarter_too_big(rr):
     row = (f"| p | {100 * r['iou2d_initial']:.1f} | {100 * r['iou2d_refine']:.1f} | {100 * r['iou2d_merged']:.1f} | "
            f"{100 * r['iou2d_merged_doorways_right']:.1f} | 25 | {bias:.1f} / 0.0 | {bias:.1f} / 0.0 | 0.0 |")
     assert row in md and "| **mean** | " in md
+    # a set with no doorways (synthetic rooms) has no doorway error: printed as a dash
+    none = rr._diagnosis(pset, [[]], MergePolicy())
+    assert none["panoramas"][0]["doorway_share"] == 0 and math.isnan(none["mean"]["depth_err_merged_doorways"])
+    md = "\n".join(rr._diagnosis_markdown({"arm": "real", **d, "synthetic_val": {"n_panoramas": 1, **none}}))
+    assert "| mean, 1 synthetic validation rooms | " in md and "| – / " in md
