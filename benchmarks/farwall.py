@@ -903,6 +903,118 @@ def real_report(by_seed: dict[int, dict[str, Any]], variant: str = "combo_real")
     return "\n".join(lines)
 
 
+# --------------------------------------------------------------------------------------
+# A depth correction of the refinement stage, fitted on validation (a study; not adopted)
+# --------------------------------------------------------------------------------------
+CORRECTION_KNOTS_M = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 12.0)
+CORRECTION_MIN_COLUMNS = 50  # a knot needs this many validation columns near it, else it keeps ratio 1
+CORRECTIONS = ("none", "scale", "per_depth")
+
+
+def fit_depth_correction(val, kind: str) -> dict[str, Any]:
+    """The factor on the refinement stage's wall distance that matches validation: ``scale``,
+    one factor (the median of ``d_gt / d_ref`` over the columns under 12 m); ``per_depth``,
+    the median ratio near each of :data:`CORRECTION_KNOTS_M` (columns within ±15 % of the
+    knot), linear between knots and flat beyond them; ``none``, 1."""
+    if kind not in CORRECTIONS:
+        raise ValueError(f"unknown correction {kind!r}; choose one of {', '.join(CORRECTIONS)}")
+    from u2rle.geometry import floor_lat_to_depth
+
+    d = floor_lat_to_depth(val.ref_floor_lat, val.camera_height_m[:, None] * np.ones_like(val.ref_floor_lat))
+    ok = val.valid & np.isfinite(val.gt_depth_m) & np.isfinite(d) & (d > 0)
+    ratio = val.gt_depth_m / np.where(ok, d, 1.0)
+    if kind == "none":
+        return {"kind": kind, "knots": [], "ratios": []}
+    if kind == "scale":
+        sel = ok & (d < 12.0)
+        return {"kind": kind, "knots": [], "ratios": [float(np.median(ratio[sel]))]}
+    ratios = []
+    for k in CORRECTION_KNOTS_M:
+        sel = ok & (np.abs(np.log(np.where(ok, d, 1.0) / k)) < np.log(1.15))
+        ratios.append(float(np.median(ratio[sel])) if sel.sum() >= CORRECTION_MIN_COLUMNS else 1.0)
+    return {"kind": kind, "knots": list(CORRECTION_KNOTS_M), "ratios": ratios}
+
+
+def apply_depth_correction(pset, corr: dict[str, Any]):
+    """A copy of ``pset`` whose refinement floor boundary puts each wall at ``d x ratio(d)``."""
+    import dataclasses
+
+    from u2rle.geometry import depth_to_floor_lat, floor_lat_to_depth
+
+    if corr["kind"] == "none":
+        return pset
+    h = pset.camera_height_m[:, None] * np.ones_like(pset.ref_floor_lat)
+    d = floor_lat_to_depth(pset.ref_floor_lat, h)
+    r = corr["ratios"][0] if corr["kind"] == "scale" else np.interp(d, corr["knots"], corr["ratios"])
+    lat = np.where(np.isfinite(d) & (d > 0), depth_to_floor_lat(np.maximum(d * r, 1e-3), h), pset.ref_floor_lat)
+    return dataclasses.replace(pset, ref_floor_lat=lat)
+
+
+def _far_near(rows: dict[str, Any]) -> dict[str, Any]:
+    m, i = rows["merged"], rows["initial"]
+    return {"far_ratio": _mean_bins(m, FAR_BINS) / _mean_bins(i, FAR_BINS),
+            "near_ratio": _mean_bins(m, NEAR_BINS) / _mean_bins(i, NEAR_BINS),
+            "bins_worse": [k for k in FAR_BINS if m[f"depth_err_{k}m"] > i[f"depth_err_{k}m"]],
+            "iou2d": float(m["iou2d"])}
+
+
+def correction_study(variant: str = "combo_real_long", seeds: tuple[int, ...] = (0, 1, 2)) -> dict[str, Any]:
+    """Each correction fitted on the far_real validation split, the safe selection run on the
+    corrected validation predictions, then scored on the far_real test split and the held-out
+    real rooms (the prediction caches of :func:`evaluate_run`; no forward pass when they exist)."""
+    out: dict[str, Any] = {"variant": variant, "seeds": {}, "fit_on": "far_real val", "rule": SAFE_OBJECTIVE}
+    for seed in seeds:
+        configure(seed, recipe="real")
+        ckpt = OUT / "refine" / variant / "best.pt"
+        if not ckpt.is_file():
+            log.info("correction study: seed %d has no %s (%s)", seed, variant, ckpt)
+            continue
+        spec = EVAL_SETS["far_real"]
+        val, test = (cached_predictions(INITIAL_CKPT, ckpt, spec, split, OUT / "cache", batch_size=16, device="cpu")
+                     for split in ("val", "test"))
+        zind = cached_predictions(INITIAL_CKPT, ckpt, ZIND_SET, "test", OUT / "cache", batch_size=16, device="cpu")
+        rows = {}
+        for kind in CORRECTIONS:
+            corr = fit_depth_correction(val, kind)
+            policy = search_merge_policy(apply_depth_correction(val, corr), SAFE_OBJECTIVE).policy
+            far = evaluate_predictions(apply_depth_correction(test, corr), policy)
+            real = evaluate_predictions(apply_depth_correction(zind, corr), policy)
+            rows[kind] = {"correction": corr, "policy": policy.to_dict(), "far_real": _far_near(far),
+                          "zind_iou2d_merged": float(real["merged"]["iou2d"]),
+                          "zind_iou2d_initial": float(real["initial"]["iou2d"]),
+                          "zind_iou2d_refine": float(real["refine"]["iou2d"])}
+        out["seeds"][str(seed)] = rows
+    configure(0)
+    return out
+
+
+def correction_report(study: dict[str, Any]) -> str:
+    seeds = sorted(study["seeds"], key=int)
+    lines = ["<!-- generated by `python benchmarks/farwall.py --correction-study`; do not edit by hand -->", "",
+             f"The refinement stage of `{study['variant']}` (seeds {', '.join(seeds)}) with its wall distances "
+             f"multiplied by a factor fitted on the {study['fit_on']} split, the safe selection "
+             f"(`{study['rule']}`) then run on the corrected validation predictions. Far / near: merged over "
+             "initial, mean depth error 5–10 m / 1–4 m, far_real test split. ZInD: merged 2D IoU on the "
+             "held-out real room, its change from no correction in brackets. Mean ± sd over seeds.", "",
+             "| correction | fitted factors, seed 0 | far (≤ 0.55) | near (≤ 1.00) | bins 5–10 m worse, per seed "
+             "| far_real 2D IoU % | ZInD merged 2D IoU % |", "|---|---|---:|---:|---|---:|---:|"]
+    for kind in CORRECTIONS:
+        per = [study["seeds"][s][kind] for s in seeds]
+        base = [study["seeds"][s]["none"]["zind_iou2d_merged"] for s in seeds]
+        c0 = per[0]["correction"]
+        fac = "–" if kind == "none" else ", ".join(f"{r:.2f}" for r in c0["ratios"])
+        zind = [p["zind_iou2d_merged"] for p in per]
+        dm, dsd = _stats([100 * (z - b) for z, b in zip(zind, base, strict=True)])
+        lines.append(f"| {kind} | {fac} | {_pm([p['far_real']['far_ratio'] for p in per], '.3f')} | "
+                     f"{_pm([p['far_real']['near_ratio'] for p in per], '.3f')} | "
+                     f"{' / '.join(str(len(p['far_real']['bins_worse'])) for p in per)} | "
+                     f"{_pm([p['far_real']['iou2d'] for p in per], '.1f', 100)} | "
+                     f"{_pm(zind, '.1f', 100)} ({dm:+.1f} ± {dsd:.1f}) |")
+    if "per_depth" in CORRECTIONS:
+        lines += ["", f"Per-depth knots (m): {', '.join(f'{k:g}' for k in CORRECTION_KNOTS_M)}."]
+    return "\n".join(lines)
+
+
 def _splice(path: Path, start: str, end: str, text: str, title: str) -> None:
     doc = path.read_text() if path.is_file() else f"# {title}\n"
     if start in doc and end in doc:
@@ -974,6 +1086,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--results-doc", type=Path, default=ROOT / "docs" / "results.md",
                     help="where the seed study's table goes (between its markers)")
     ap.add_argument("--distribution", action="store_true", help="also count training columns per bin")
+    ap.add_argument("--correction-study", action="store_true",
+                    help="fit a depth correction of combo_real_long's refinement stage on far_real validation (no "
+                    "training), score it on test and the held-out real room, write its section of docs/farwall.md")
     ap.add_argument("--reevaluate", action="store_true",
                     help="score finished variants again from their checkpoints and prediction caches (new merge "
                     "rows; no training)")
@@ -983,6 +1098,15 @@ def main(argv: list[str] | None = None) -> None:
         os.chdir(ROOT)
         _setup_logging(SAFE_SWEEP_DIR / "zind.log")
         sweep_real_rooms(SAFE_SWEEP_DIR)
+    if args.correction_study:
+        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+        os.chdir(ROOT)
+        study = correction_study()
+        (BASE / "correction_study.json").write_text(json.dumps(study, indent=1))
+        _splice(args.doc, "<!-- correction:start -->", "<!-- correction:end -->", correction_report(study),
+                "Far walls")
+        print(correction_report(study))
+        return
     if args.report or args.sweep_zind:
         write_report(args.doc, args.results_doc)
         return

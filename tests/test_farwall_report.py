@@ -164,3 +164,48 @@ def test_sweep_report_prints_the_champion_on_the_held_out_real_rooms(farwall, tm
     assert "`u2rle sweep X` (1 trials" in text
     (trial / farwall.SWEEP_ZIND).unlink()
     assert "held-out real ZInD rooms" not in farwall.sweep_report(sweep, "u2rle sweep X")
+
+
+def test_depth_correction_fits_and_undoes_a_stage_that_draws_walls_a_quarter_too_far(farwall):
+    import dataclasses
+
+    import numpy as np
+
+    from u2rle.geometry import depth_to_floor_lat, floor_lat_to_depth
+    from u2rle.predictions import synthetic_prediction_set
+
+    ps = synthetic_prediction_set(n=12, width=256, seed=3)
+    h = ps.camera_height_m[:, None] * np.ones_like(ps.gt_floor_lat)
+    ps = dataclasses.replace(ps, ref_floor_lat=depth_to_floor_lat(1.25 * ps.gt_depth_m, h))  # 1.25x too far
+    scale = farwall.fit_depth_correction(ps, "scale")
+    assert scale["ratios"] == [pytest.approx(0.8)]
+    fixed = farwall.apply_depth_correction(ps, scale)
+    np.testing.assert_allclose(floor_lat_to_depth(fixed.ref_floor_lat, h), ps.gt_depth_m, rtol=1e-9)
+    np.testing.assert_array_equal(fixed.init_floor_lat, ps.init_floor_lat)  # the initial stage is left alone
+    per = farwall.fit_depth_correction(ps, "per_depth")
+    assert per["knots"] == list(farwall.CORRECTION_KNOTS_M)
+    # a knot with enough columns near it gets 0.8; one with too few keeps 1
+    counts = [np.sum(np.abs(np.log(1.25 * ps.gt_depth_m / k)) < np.log(1.15)) for k in per["knots"]]
+    for r, c in zip(per["ratios"], counts, strict=True):
+        assert r == (pytest.approx(0.8) if c >= farwall.CORRECTION_MIN_COLUMNS else 1.0)
+    assert any(c >= farwall.CORRECTION_MIN_COLUMNS for c in counts)
+    assert farwall.apply_depth_correction(ps, farwall.fit_depth_correction(ps, "none")) is ps
+    with pytest.raises(ValueError, match="unknown correction"):
+        farwall.fit_depth_correction(ps, "isotonic")
+
+
+def test_correction_report_prints_every_correction_and_the_real_room_change(farwall):
+    def row(far, near, worse, iou, zind):
+        return {"correction": {"kind": "x", "knots": [1.0], "ratios": [0.9]}, "policy": {},
+                "far_real": {"far_ratio": far, "near_ratio": near, "bins_worse": worse, "iou2d": iou},
+                "zind_iou2d_merged": zind}
+
+    study = {"variant": "v", "fit_on": "far_real val", "rule": "far_depth_err_safe", "seeds": {
+        "0": {"none": row(0.6, 0.9, [], 0.78, 0.48), "scale": row(0.56, 0.82, [7], 0.79, 0.47),
+              "per_depth": row(0.54, 0.84, [], 0.8, 0.475)},
+        "1": {"none": row(0.62, 0.9, [], 0.78, 0.50), "scale": row(0.58, 0.82, [], 0.79, 0.50),
+              "per_depth": row(0.56, 0.86, [], 0.8, 0.495)}}}
+    md = farwall.correction_report(study)
+    assert "| none | – | 0.610 ± 0.014 | 0.900 ± 0.000 | 0 / 0 | 78.0 ± 0.0 | 49.0 ± 1.4 (+0.0 ± 0.0) |" in md
+    assert "| scale | 0.90 | 0.570 ± 0.014 | 0.820 ± 0.000 | 1 / 0 | 79.0 ± 0.0 | 48.5 ± 2.1 (-0.5 ± 0.7) |" in md
+    assert "| per_depth | 0.90 | 0.550 ± 0.014 | 0.850 ± 0.014 | 0 / 0 | 80.0 ± 0.0 | 48.5 ± 1.4 (-0.5 ± 0.0) |" in md
