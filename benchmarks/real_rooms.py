@@ -169,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="synthetic options the anneal arm's rooms add to the real arm's (e.g. open_doors=0.7): "
                          "the same rooms, drawn or rendered otherwise; pair it with a plain anneal arm of "
                          "another --anneal-name to compare at one budget")
+    ap.add_argument("--synthetic-options", default="", metavar="K=V[,K=V]",
+                    help="synthetic options every arm's rooms add (e.g. open_doors=0.7); recorded in the protocol")
     ap.add_argument("--anneal-name", default="anneal",
                     help="name (and folder) of the anneal arm, to keep variants apart")
     ap.add_argument("--hires-width", type=int, default=1024, help="width of the hires arm (a refinement stage)")
@@ -242,9 +244,11 @@ def main(argv: list[str] | None = None) -> int:
         "policy": POLICY.to_dict(), "width": args.width, "n": args.n, "backbone": args.backbone,
         "pretrained": args.pretrained, "seed": args.seed, "refine_init": args.refine_init,
         "refine_far_frac": args.refine_far_frac, "refine_floor_weight": args.refine_floor_weight,
+        **({"synthetic_options": args.synthetic_options} if args.synthetic_options else {}),
     }
     base = (f"synthetic:n={args.n},seed={args.seed},val_size={args.val_size},test_size={args.val_size},"
-            f"clutter=home,camera=real,cache_dir={out / 'render'}")  # rendered once, read back every epoch
+            f"clutter=home,camera=real,{args.synthetic_options + ',' if args.synthetic_options else ''}"
+            f"cache_dir={out / 'render'}")  # rendered once, read back every epoch
     specs = {
         "procedural": base,
         "real": f"{base},appearance={source},appearance_ratio={args.ratio},appearance_cache={out / 'bank'},"
