@@ -118,6 +118,12 @@ def _stage_cfg(stage: str, data: str, args: argparse.Namespace, epochs: int, lr:
     }, f"real_rooms {stage}")
 
 
+def _with_options(spec: str, seed: int, options: str) -> str:
+    """``spec`` (the synthetic part a ``seed={seed},`` item opens) with ``options`` (``k=v,...``)
+    right after that item; ``spec`` itself when ``options`` is empty."""
+    return spec.replace(f"seed={seed},", f"seed={seed},{options},", 1) if options else spec
+
+
 def _score(init: Path, ref: Path, zind: str, cache: Path, width: int, split: str = "test") -> dict[str, float]:
     """Both stages and their merge (paper policy) on a split of ``zind`` (the held-out rooms
     by default)."""
@@ -275,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
             for stage in ("initial", "refine"):
                 data = specs[arm]
                 if stage == "refine" and args.refine_far_frac is not None:
-                    data = data.replace(f"seed={args.seed},", f"seed={args.seed},far_frac={args.refine_far_frac},", 1)
+                    data = _with_options(data, args.seed, f"far_frac={args.refine_far_frac}")
                 cfg = _stage_cfg(stage, data, args, k, args.lr, args.batch)
                 if stage == "refine" and args.refine_init == "initial":  # every tensor the stages share
                     cfg = from_dict(TrainConfig, {**to_dict(cfg), "init_checkpoint": str(ck["initial"]),
@@ -291,9 +297,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[{arm} epoch {k}] held-out {s}", flush=True)
     # anneal: the real arm's end cooled down on its own data; mix: the same on its data plus
     # --mix-repeat copies of the training rooms' real panoramas (never the held-out rooms)
-    real_opts = specs["real"].replace(f"seed={args.seed},", f"seed={args.seed},{args.anneal_options},", 1) \
-        if args.anneal_options else specs["real"]
-    anneal_data = {"anneal": real_opts, "mix": f"{specs['real']} + {args.mix_repeat}*{zind}"}
+    anneal_data = {"anneal": _with_options(specs["real"], args.seed, args.anneal_options),
+                   "mix": f"{specs['real']} + {args.mix_repeat}*{zind}"}
     for kind in ("anneal", "mix"):
         if kind not in arms:
             continue
@@ -307,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         for stage in ("initial", "refine"):
             data = anneal_data[kind]
             if stage == "refine" and args.refine_far_frac is not None and kind == "anneal":  # the real arm's rooms
-                data = data.replace(f"seed={args.seed},", f"seed={args.seed},far_frac={args.refine_far_frac},", 1)
+                data = _with_options(data, args.seed, f"far_frac={args.refine_far_frac}")
             cfg = _stage_cfg(stage, data, args, args.anneal_epochs, args.lr, args.batch,
                              init=str(start[stage]), schedule="cosine")
             t0 = time.perf_counter()
@@ -498,20 +503,6 @@ def _inference_study(out: Path, zind: str, width: int, arm: str) -> dict[str, An
     return rows
 
 
-def _span_columns(a: np.ndarray, b: np.ndarray, width: int) -> np.ndarray:
-    """Boolean ``(width,)``: the columns whose centre ray passes through the wall segment
-    ``a``-``b`` (floor-plane metres, camera at the origin; the shorter arc between its ends)."""
-    from u2rle.geometry import column_lons, xy_to_lon
-
-    def wrap(x):
-        return (np.asarray(x) + np.pi) % (2 * np.pi) - np.pi
-
-    la, lb = xy_to_lon(np.asarray(a, np.float64)), xy_to_lon(np.asarray(b, np.float64))
-    d = float(wrap(lb - la))
-    t = wrap(column_lons(width) - la) * (1.0 if d >= 0 else -1.0)
-    return (t >= 0) & (t <= abs(d))
-
-
 DIAGNOSIS_KEYS = ("iou2d_initial", "iou2d_refine", "iou2d_merged", "iou2d_merged_doorways_right", "doorway_share",
                   "floor_bias_deg_initial", "floor_bias_deg_refine", "floor_abs_err_deg_initial",
                   "floor_abs_err_deg_refine", "ceil_bias_deg_initial", "depth_err_merged_doorways",
@@ -530,7 +521,7 @@ def _diagnosis(pset, doorways: list[list[tuple[np.ndarray, np.ndarray]]], policy
     ceiling height the initial stage's floor and ceiling boundaries agree on (median over
     columns of ``h + d_floor tan(lat_ceil)``) over the annotated one.
     """
-    from u2rle.geometry import floor_lat_to_depth
+    from u2rle.geometry import floor_lat_to_depth, segment_columns
     from u2rle.metrics import iou_2d, star_polygon
 
     h = pset.camera_height_m
@@ -540,7 +531,7 @@ def _diagnosis(pset, doorways: list[list[tuple[np.ndarray, np.ndarray]]], policy
         v = pset.valid[i]
         door = np.zeros(pset.width, bool)
         for a, b in doorways[i]:
-            door |= _span_columns(a, b, pset.width)
+            door |= segment_columns(a, b, pset.width)
 
         def iou(lat, i=i):
             return float(iou_2d(star_polygon(lat, h[i]), pset.gt_polygons[i]))
@@ -568,6 +559,7 @@ def _diagnosis(pset, doorways: list[list[tuple[np.ndarray, np.ndarray]]], policy
             "depth_err_merged_other": float(derr[v & ~door].mean()) if (v & ~door).any() else math.nan,
             "ceiling_height_ratio_initial": float(h_ceil / pset.ceiling_height_m[i]),
         })
+
     def nanmean(x: list[float]) -> float:
         x = [v for v in x if not math.isnan(v)]
         return float(np.mean(x)) if x else math.nan
@@ -623,12 +615,11 @@ def _diagnosis_markdown(d: dict[str, Any]) -> list[str]:
              "boundary's latitude (positive: drawn above the annotation, the wall too far). Doorways: the columns "
              "through annotated doors and openings.", "",
              "| panorama | " + " | ".join(c[0] for c in cols) + " |", "|---|" + "---:|" * len(cols)]
-    extra = [{"name": "**mean**", **d["mean"]}]
+    rows = [(r["name"].split("partial_")[-1], r) for r in d["panoramas"]] + [("**mean**", d["mean"])]
     if "synthetic_val" in d:
         sv = d["synthetic_val"]
-        extra.append({"name": f"mean, {sv['n_panoramas']} synthetic validation rooms", **sv["mean"]})
-    for r in d["panoramas"] + extra:
-        name = r["name"].split("partial_")[-1] if r in d["panoramas"] else r["name"]
+        rows.append((f"mean, {sv['n_panoramas']} synthetic validation rooms", sv["mean"]))
+    for name, r in rows:
         lines.append(f"| {name} | " + " | ".join(cell(r, c[1], c[2], c[3]) for c in cols) + " |")
     return lines
 

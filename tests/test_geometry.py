@@ -183,3 +183,13 @@ def test_corners_and_corner_target():
     cols = g.visible_corner_columns(hidden, w)
     assert len(cols) == 5  # (3, 1) is behind the corner (1, 1)
     assert np.min(np.abs(cols - g.lon_to_col(np.arctan2(-3.0, 1.0), w))) > 1
+
+
+def test_segment_columns_are_the_rays_through_a_wall_segment():
+    # the wall ahead (y = 2, x from -2 to 2) spans longitudes -45..45 degrees: 16 of 64 columns
+    front = g.segment_columns(np.array([-2.0, 2.0]), np.array([2.0, 2.0]), 64)
+    assert front.sum() == 16 and front[24:40].all()
+    # behind the camera the segment crosses the +-180 degree seam: the shorter arc, either order
+    back = g.segment_columns(np.array([2.0, -2.0]), np.array([-2.0, -2.0]), 64)
+    assert back.sum() == 16 and back[:8].all() and back[-8:].all()
+    np.testing.assert_array_equal(back, g.segment_columns(np.array([-2.0, -2.0]), np.array([2.0, -2.0]), 64))

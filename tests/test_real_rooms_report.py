@@ -131,18 +131,6 @@ def test_ftcv_markdown_marks_the_choice_and_prints_every_candidate(rr):
     assert "| pretrained | 0 | 50.0 | 50.0 | 50.0 | 50.0 |" in text
 
 
-def test_span_columns_are_the_rays_through_a_wall_segment(rr):
-    import numpy as np
-
-    # the wall ahead (y = 2, x from -2 to 2) spans longitudes -45..45 degrees: 16 of 64 columns
-    front = rr._span_columns(np.array([-2.0, 2.0]), np.array([2.0, 2.0]), 64)
-    assert front.sum() == 16 and front[24:40].all()
-    # behind the camera the segment crosses the +-180 degree seam: the shorter arc, either order
-    back = rr._span_columns(np.array([2.0, -2.0]), np.array([-2.0, -2.0]), 64)
-    assert back.sum() == 16 and back[:8].all() and back[-8:].all()
-    np.testing.assert_array_equal(back, rr._span_columns(np.array([-2.0, -2.0]), np.array([2.0, -2.0]), 64))
-
-
 def test_diagnosis_of_a_room_drawn_a_quarter_too_big(rr):
     """A 4 m square, camera in the middle: the initial stage draws every wall 1.25x too far
     with the right ceiling line, the refinement stage is exact, the front wall is a doorway."""

@@ -398,11 +398,7 @@ def _doorway_columns(room, feature, width: int) -> np.ndarray:
     """The columns (boolean, ``(width,)``) whose rays pass through a wall feature."""
     p = room.polygon
     a, b = p[feature.edge], p[(feature.edge + 1) % len(p)]
-    ends = np.array([a + feature.f0 * (b - a), a + feature.f1 * (b - a)])
-    la, lb = geometry.xy_to_lon(ends)
-    d = (lb - la + np.pi) % (2 * np.pi) - np.pi
-    t = ((geometry.column_lons(width) - la + np.pi) % (2 * np.pi) - np.pi) * np.sign(d)
-    return (t >= 0) & (t <= abs(d))
+    return geometry.segment_columns(a + feature.f0 * (b - a), a + feature.f1 * (b - a), width)
 
 
 def test_open_doors_open_only_the_doors_and_never_move_the_ground_truth():

@@ -45,6 +45,7 @@ __all__ = [
     "column_lons",
     "lon_to_dir",
     "xy_to_lon",
+    "segment_columns",
     "floor_lat_to_depth",
     "depth_to_floor_lat",
     "ceil_lat_to_depth",
@@ -110,6 +111,19 @@ def xy_to_lon(xy: np.ndarray) -> np.ndarray:
     """Floor-plane points ``(..., 2)`` -> longitude ``atan2(-x, y)`` in ``[-pi, pi]``."""
     xy = np.asarray(xy, dtype=np.float64)
     return np.arctan2(-xy[..., 0], xy[..., 1])
+
+
+def segment_columns(a: np.ndarray, b: np.ndarray, width: int) -> np.ndarray:
+    """Boolean ``(width,)``: the columns whose centre ray passes through the floor-plane
+    segment ``a``-``b`` (camera at the origin; the shorter arc between the ends' longitudes,
+    so a segment behind the camera spans the +-pi seam). Either order of the ends."""
+    def wrap(x: np.ndarray | float) -> np.ndarray:
+        return (np.asarray(x) + np.pi) % TWO_PI - np.pi
+
+    la, lb = xy_to_lon(a), xy_to_lon(b)
+    d = float(wrap(lb - la))
+    t = wrap(column_lons(width) - la) * (1.0 if d >= 0 else -1.0)
+    return (t >= 0) & (t <= abs(d))
 
 
 # --------------------------------------------------------------------------------------
