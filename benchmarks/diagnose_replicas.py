@@ -11,7 +11,9 @@ in separate configurations of the same step:
   (:class:`u2rle.distributed.ReplicaBatchNorm`: one all-reduce a layer each way);
 - ``+ DDP gradients, local batch norm``: gradient averaging (DDP over gloo) with each
   worker's own batch-norm statistics;
-- ``+ both``: what ``replicas: 2`` runs.
+- ``+ both, over gloo``: global batch norm and DDP, every sum over gloo's loopback TCP;
+- ``+ both, sums through shared memory``: what ``replicas: 2`` runs
+  (:class:`u2rle.hostreduce.HostReducer` for the batch-norm sums and DDP's gradients).
 
 Prints the median step time of each (rounds alternate the configurations) and the
 samples/s ratio to the reference; ``--out`` writes the rows as JSON. A diagnosis, not a
@@ -32,16 +34,18 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from pipelines.mlflow_server import free_port
-from u2rle.distributed import convert_batchnorm
+from u2rle.distributed import Replica, convert_batchnorm, set_host_reducer
+from u2rle.hostreduce import HostReducer
 from u2rle.model import build_model
 
 GLOBAL_BATCH = 8
-CONFIGS = [  # (label, processes, global batch norm, DDP)
-    ("1 process", 1, False, False),
-    ("2 processes, no collective", 2, False, False),
-    ("+ global batch norm", 2, True, False),
-    ("+ DDP gradients, local batch norm", 2, False, True),
-    ("+ both (replicas: 2)", 2, True, True),
+CONFIGS = [  # (label, processes, global batch norm, DDP, sums through shared memory)
+    ("1 process", 1, False, False, False),
+    ("2 processes, no collective", 2, False, False, False),
+    ("+ global batch norm", 2, True, False, False),
+    ("+ DDP gradients, local batch norm", 2, False, True, False),
+    ("+ both, over gloo", 2, True, True, False),
+    ("+ both, sums through shared memory (replicas: 2)", 2, True, True, True),
 ]
 
 
@@ -59,7 +63,8 @@ def _step_time(model: torch.nn.Module, x: torch.Tensor, steps: int) -> float:
     return rest[len(rest) // 2]
 
 
-def _worker(rank: int, world: int, global_bn: bool, ddp: bool, port: int, steps: int, out) -> None:
+def _worker(rank: int, world: int, global_bn: bool, ddp: bool, host: HostReducer | None, port: int, steps: int,
+            out) -> None:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     model = build_model(stage="initial", backbone="resnet18", compression="cphc").train()
@@ -67,21 +72,25 @@ def _worker(rank: int, world: int, global_bn: bool, ddp: bool, port: int, steps:
     if global_bn or ddp:
         os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
         dist.init_process_group("gloo", rank=rank, world_size=world)
+        set_host_reducer(host.bind(rank) if host is not None else None)
         if global_bn:
             model = convert_batchnorm(model, cuda=False)
-        if ddp:
-            model = torch.nn.parallel.DistributedDataParallel(model, forward_sync_buffers=False)
+        if ddp:  # as Replica.wrap does (which adds the shared-memory hook when a reducer is set)
+            model = Replica(rank, world).wrap(model) if global_bn else \
+                torch.nn.parallel.DistributedDataParallel(model, forward_sync_buffers=False)
         dist.barrier()
     out.put(_step_time(model, x, steps))
     if dist.is_initialized():
         dist.destroy_process_group()
 
 
-def measure(world: int, global_bn: bool, ddp: bool, steps: int) -> float:
+def measure(world: int, global_bn: bool, ddp: bool, shared: bool, steps: int) -> float:
     """The slowest process's median step time (s): the step is as slow as its slowest replica."""
     ctx = mp.get_context("spawn")
     out, port = ctx.Queue(), free_port()
-    procs = [ctx.Process(target=_worker, args=(r, world, global_bn, ddp, port, steps, out)) for r in range(world)]
+    host = HostReducer(world, ctx) if shared else None
+    procs = [ctx.Process(target=_worker, args=(r, world, global_bn, ddp, host, port, steps, out))
+             for r in range(world)]
     for p in procs:
         p.start()
     times = [out.get(timeout=900) for _ in procs]
@@ -98,8 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     times: dict[str, list[float]] = {label: [] for label, *_ in CONFIGS}
     for _ in range(args.rounds):
-        for label, world, global_bn, ddp in CONFIGS:
-            times[label].append(measure(world, global_bn, ddp, args.steps))
+        for label, world, global_bn, ddp, shared in CONFIGS:
+            times[label].append(measure(world, global_bn, ddp, shared, args.steps))
     ref = sorted(times[CONFIGS[0][0]])[len(times[CONFIGS[0][0]]) // 2]
     rows = []
     print("| configuration | step (s), median | samples/s over 1 process |\n|---|---:|---:|")

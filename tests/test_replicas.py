@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from tests.conftest import tiny_train_config
-from u2rle.distributed import Replica, ReplicaBatchNorm, ReplicaFailed, launch
+from u2rle.distributed import Replica, ReplicaBatchNorm, ReplicaFailed, all_reduce_sum_, launch
 from u2rle.train import load_checkpoint, train
 
 DATA = "synthetic:n=12,seed=3,val_size=2,test_size=2"  # 12 training panoramas: 3 steps of 4 an epoch
@@ -69,9 +69,30 @@ def test_replica_batchnorm_is_one_workers_batchnorm_of_the_global_batch():
     assert got["wgrad"].shape == ref.weight.grad.shape
 
 
+def _sum_of_ranks(replica: Replica) -> tuple[str, float]:
+    """Where this process's replica sums go, and the sum of the ranks through them."""
+    from u2rle import distributed
+
+    t = torch.tensor([float(replica.rank)])
+    return type(distributed._host).__name__, float(all_reduce_sum_(t)[0])
+
+
+def _fail_in_a_sum(replica: Replica) -> str:
+    if replica.rank == 1:
+        raise ArithmeticError("replica 1 fails on purpose")
+    all_reduce_sum_(torch.ones(3))  # waits in shared memory for the failed peer
+    return "unreachable"
+
+
 def test_a_failing_replica_is_reported_in_the_caller():
     with pytest.raises(ReplicaFailed, match="replica 1 fails on purpose"):
         launch(_fail_on_rank_1, 2, "cpu")
+    with pytest.raises(ReplicaFailed, match="replica 1 fails on purpose"):  # in a shared-memory sum
+        launch(_fail_in_a_sum, 2, "cpu")
+
+
+def test_spawned_cpu_replicas_sum_through_shared_memory():
+    assert launch(_sum_of_ranks, 3, "cpu") == ("HostReducer", 3.0)  # 0 + 1 + 2
 
 
 def test_two_replicas_follow_one_worker_and_resume(tmp_path):

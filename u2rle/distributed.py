@@ -25,6 +25,10 @@ that follow one worker's recipe:
   autograd-aware all-reduces. Running statistics use the global count (unbiased
   variance), as one worker's BatchNorm does. It all-reduces once a layer each way (sums
   and sums of squares in one message), since each collective makes the replicas wait.
+* **Sums on one host** (CPU replicas this module spawns): the batch-norm messages, DDP's
+  gradient buckets (a DDP communication hook) and :meth:`Replica.sum` go through shared
+  memory (:class:`u2rle.hostreduce.HostReducer`), not gloo's loopback TCP; gloo still joins
+  the group, broadcasts the initial weights and runs the barriers and gathers.
 * **Dropout** draws per replica: each replica reseeds torch at the start of an epoch from
   ``(seed, epoch, rank)``, so a resumed run repeats an uninterrupted one.
 * **Rank 0 writes**: ``config.yaml``, checkpoints, ``metrics.json``, the ``report`` calls
@@ -57,18 +61,47 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from u2rle.hostreduce import HostReducer
 from u2rle.runtime import resolve_device
 
-__all__ = ["Replica", "ReplicaBatchNorm", "ReplicaFailed", "launch", "convert_batchnorm", "one_worker_batches"]
+__all__ = ["Replica", "ReplicaBatchNorm", "ReplicaFailed", "all_reduce_sum_", "convert_batchnorm", "launch",
+           "one_worker_batches", "set_host_reducer"]
 
 LOOPBACK = "127.0.0.1"
 # a collective waits this long for a slow peer (rank 0 validating an epoch) before failing
 TIMEOUT = datetime.timedelta(hours=1)
 PARENT_POLL_S = 1.0
+# the shared-memory reducer of this process's group (CPU replicas spawned on one host), else None
+_host: HostReducer | None = None
 
 
 class ReplicaFailed(RuntimeError):
     """A spawned replica raised; the message holds its traceback."""
+
+
+def set_host_reducer(host: HostReducer | None) -> None:
+    """Route this process's replica sums (batch norm, DDP's gradients, :meth:`Replica.sum`)
+    through ``host``, already bound to this process's rank; ``None``: through the process group."""
+    global _host
+    _host = host
+
+
+def all_reduce_sum_(t: torch.Tensor) -> torch.Tensor:
+    """Sum ``t`` over the process group in place: through shared memory between CPU
+    replicas spawned on one host (:mod:`u2rle.hostreduce`), else ``dist.all_reduce``."""
+    if _host is not None:
+        return _host.all_reduce_(t)
+    dist.all_reduce(t)
+    return t
+
+
+def _host_gradient_hook(reducer, bucket):  # DDP checks the annotations: none, or evaluated ones
+    """DDP's gradient average (sum, then divide by the group size) through the host reducer
+    ``reducer``, for the ``dist.GradBucket`` ``bucket``."""
+    buf = reducer.all_reduce_(bucket.buffer()).div_(reducer.world)
+    fut: torch.futures.Future = torch.futures.Future()
+    fut.set_result(buf)
+    return fut
 
 
 # --------------------------------------------------------------------------------------
@@ -80,15 +113,11 @@ class _AllReduceSum(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, t: torch.Tensor) -> torch.Tensor:
-        t = t.clone()
-        dist.all_reduce(t)
-        return t
+        return all_reduce_sum_(t.clone())
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        grad = grad.clone()
-        dist.all_reduce(grad)
-        return grad
+        return all_reduce_sum_(grad.clone())
 
 
 class ReplicaBatchNorm(nn.modules.batchnorm._BatchNorm):
@@ -189,8 +218,11 @@ class Replica:
         model = convert_batchnorm(model, cuda)
         # the statistics are global, so every replica holds the same buffers: synced once at
         # construction (rank 0's), never again each forward
-        return nn.parallel.DistributedDataParallel(model, device_ids=[self.device.index] if cuda else None,
-                                                   forward_sync_buffers=False)
+        ddp = nn.parallel.DistributedDataParallel(model, device_ids=[self.device.index] if cuda else None,
+                                                  forward_sync_buffers=False)
+        if _host is not None and not cuda:  # the gradients go through shared memory too
+            ddp.register_comm_hook(_host, _host_gradient_hook)
+        return ddp
 
     def shard(self, batches: list[list[int]]) -> list[list[int]]:
         """This replica's part of each global batch (one worker's batches, in order).
@@ -222,9 +254,7 @@ class Replica:
     def sum(self, t: torch.Tensor) -> torch.Tensor:
         if self.world_size == 1:
             return t
-        t = t.detach().clone()
-        dist.all_reduce(t)
-        return t
+        return all_reduce_sum_(t.detach().clone())
 
     def seed_epoch(self, seed: int, epoch: int) -> None:
         """Per-replica torch draws (dropout) for an epoch; one replica keeps its stream."""
@@ -284,7 +314,9 @@ def _under_torchrun(replicas: int) -> bool:
     return True
 
 
-def _join(rank: int, world: int, backend: str, device: str, store: Any | None) -> Replica:
+def _join(rank: int, world: int, backend: str, device: str, store: Any | None,
+          host: HostReducer | None = None) -> Replica:
+    set_host_reducer(host)
     dev = torch.device(device)
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
@@ -313,16 +345,20 @@ def _run_spawned(fn, replicas: int, backend: str, devices: list[str], args: tupl
     store = dist.TCPStore(LOOPBACK, 0, replicas, is_master=True, timeout=TIMEOUT, wait_for_workers=False)
     ctx = mp.get_context("spawn")
     errors = ctx.SimpleQueue()
+    # CPU replicas of one host sum through shared memory (gloo still joins them and broadcasts)
+    host = HostReducer(replicas, ctx, timeout_s=TIMEOUT.total_seconds()) if backend == "gloo" else None
     procs = [ctx.Process(target=_replica_main, name=f"u2rle-replica-{rank}",
                          args=(fn, args, rank, replicas, backend, devices[rank], store.port, threads, errors,
-                               os.getpid()))
+                               os.getpid(), host))
              for rank in range(1, replicas)]
     for p in procs:
         p.start()
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        replica = _join(0, replicas, backend, devices[0], store)
+        if host is not None:
+            host.bind(0, alive=lambda: all(p.is_alive() for p in procs))
+        replica = _join(0, replicas, backend, devices[0], store, host)
         try:
             result = fn(replica, *args, **main_only)
         except Exception as exc:
@@ -339,8 +375,7 @@ def _run_spawned(fn, replicas: int, backend: str, devices: list[str], args: tupl
         return result
     finally:
         torch.set_num_threads(before)
-        if dist.is_initialized():
-            dist.destroy_process_group()
+        _leave()
         for p in procs:
             p.join(timeout=10)
             if p.is_alive():
@@ -372,16 +407,21 @@ def _exit_with_parent(parent: int) -> None:
 
 
 def _replica_main(fn, args: tuple, rank: int, world: int, backend: str, device: str, port: int, threads: int,
-                  errors, parent: int) -> None:
+                  errors, parent: int, host: HostReducer | None = None) -> None:
     _exit_with_parent(parent)
     torch.set_num_threads(threads)
     try:
         store = dist.TCPStore(LOOPBACK, port, world, is_master=False, timeout=TIMEOUT)
-        replica = _join(rank, world, backend, device, store)
+        replica = _join(rank, world, backend, device, store, host.bind(rank) if host is not None else None)
         fn(replica, *args)
     except BaseException as exc:
         errors.put((rank, type(exc).__name__, traceback.format_exc()))
         raise SystemExit(1) from None
     finally:
-        if dist.is_initialized():
-            dist.destroy_process_group()
+        _leave()
+
+
+def _leave() -> None:
+    set_host_reducer(None)
+    if dist.is_initialized():
+        dist.destroy_process_group()
