@@ -364,7 +364,8 @@ def concurrent_matmul_scaling(n_procs: int, n: int = 1024, repeats: int = 30) ->
 
 def case_replicas(args) -> list[dict]:
     """Training samples/s of one stage with 1 and ``--replicas`` N replicas, the same global
-    batch, one thread per replica (``u2rle.train.train``, gloo on the CPU); the time is the
+    batch, one thread per replica (``u2rle.train.train``: a gloo group on the CPU, whose sums
+    go through shared memory, :mod:`u2rle.hostreduce`); the time is the
     last epoch's training loop (no spawn, start-up or validation). Two rounds, 1 and N
     replicas alternated, medians; the machine's own ceiling for N one-thread processes
     (:func:`concurrent_matmul_scaling`) is measured before each round, and the speedup is
@@ -381,7 +382,8 @@ def case_replicas(args) -> list[dict]:
                        optim=OptimConfig(epochs=2, batch_size=batch, lr=1e-4))
     cfg = {"backbone": "resnet18", "compression": "cphc", "stage": "initial", "input": f"{width // 2}x{width}",
            "global_batch": batch, "train_samples": n_train, "threads_per_replica": 1, "precision": "fp32",
-           "backend": "gloo", "timed": "last epoch's training loop, median of 2 rounds (1 and N alternated)"}
+           "backend": "gloo group, sums through shared memory",
+           "timed": "last epoch's training loop, median of 2 rounds (1 and N alternated)"}
     n = args.replicas
     rates: dict[int, list[float]] = {1: [], n: []}
     ceilings = []

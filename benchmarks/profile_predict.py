@@ -1,9 +1,11 @@
 """Where `u2rle predict`'s time goes: per layer group and per stage, for each model.
 
     python benchmarks/profile_predict.py [--models resnet50,efficientnet-lite0] [--width 1024]
-        [--repeats 5] [--doc docs/speed.md] [--out FILE]
+        [--precisions fp32,bf16] [--repeats 5] [--doc docs/speed.md] [--out FILE]
 
-One panorama (batch 1) through both stages at ``--width`` (512x1024 by default), fp32, the
+One panorama (batch 1) through both stages at ``--width`` (512x1024 by default), in each
+precision of ``--precisions`` as ``u2rle predict`` runs it (fp32; bf16 with channels-last,
+fused, under autocast: only where the CPU runs bf16 in hardware, the default then), the
 threads torch is given, random weights. Each stage's forward is split into its layer groups
 (encoder stem and stages, the compression, the LSTM, the heads) by timing forward hooks:
 the median of ``--repeats`` passes after a warm-up. The same pass under ``torch.profiler``
@@ -120,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", default="resnet50,efficientnet-lite0")
     ap.add_argument("--width", type=int, default=1024)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--precisions", help="comma-separated, of fp32, bf16 (default: fp32, and bf16 where the CPU "
+                    "runs it in hardware)")
     ap.add_argument("--doc", type=Path, help="write the tables into this Markdown file (between its markers)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
@@ -127,21 +131,32 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from u2rle.predict import Predictor, collect_images, predict_files
+    from u2rle.runtime import autocast_context, bf16_support
 
+    cpu = torch.device("cpu")
+    precisions = (args.precisions.split(",") if args.precisions else
+                  ["fp32", *(["bf16"] if bf16_support(cpu) else [])])
+    if "bf16" in precisions and not bf16_support(cpu):
+        ap.error("bf16 runs only where the CPU has bf16 in hardware (u2rle.runtime.bf16_support)")
     env = environment()
     panos = collect_images([zind_sample() / "000" / "panos"])[:1]
     recs, lines = [], []
     with tempfile.TemporaryDirectory(prefix="u2rle-profile-") as tmp_s:
         tmp = Path(tmp_s)
-        for m in args.models.split(","):
+        for m, prec in ((m, p) for m in args.models.split(",") for p in precisions):
             ck = _checkpoints(tmp, args.width, m)
-            pred = Predictor(ck["initial"], ck["refine"], precision="fp32", always_refine=True)
-            ref = Predictor(ck["initial"], ck["refine"], precision="fp32", always_refine=True, fuse=False)
+            pred = Predictor(ck["initial"], ck["refine"], precision=prec, channels_last=None, always_refine=True)
             x = torch.rand(1, 3, args.width // 2, args.width)
-            stages = {"initial": profile_stage(pred.initial, x, args.repeats),
-                      "refine": profile_stage(pred.refine, x, args.repeats)}
-            fusion = fusion_gain(ref.initial, pred.initial, x, args.repeats)
-            ops = top_ops(pred.initial, x)
+            if pred.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            with autocast_context(cpu, prec):
+                stages = {"initial": profile_stage(pred.initial, x, args.repeats),
+                          "refine": profile_stage(pred.refine, x, args.repeats)}
+                ops = top_ops(pred.initial, x)
+            fusion = None
+            if prec == "fp32":
+                ref = Predictor(ck["initial"], ck["refine"], precision="fp32", always_refine=True, fuse=False)
+                fusion = fusion_gain(ref.initial, pred.initial, x, args.repeats)
             end_to_end = None
             if panos:
                 predict_files(pred, panos, tmp / "warm", overlays=False, progress=False)
@@ -151,17 +166,22 @@ def main(argv: list[str] | None = None) -> int:
                     predict_files(pred, panos, tmp / "out", overlays=False, progress=False)
                     runs.append(time.perf_counter() - t0)
                 end_to_end = statistics.median(runs) * 1e3
-            cfg = {**MODELS[m][1], "input": f"{args.width // 2}x{args.width}", "precision": "fp32", "batch": 1}
+            cfg = {**MODELS[m][1], "input": f"{args.width // 2}x{args.width}", "precision": prec, "batch": 1,
+                   "channels_last": pred.channels_last}
+            suffix = "" if prec == "fp32" else f"/{prec}"
             for stage, parts in stages.items():
-                recs.append(record(f"profile_forward_ms/{m}/{stage}", parts["forward"], "ms", cfg, parts=parts))
+                recs.append(record(f"profile_forward_ms/{m}/{stage}{suffix}", parts["forward"], "ms", cfg,
+                                   parts=parts))
             if end_to_end is not None:
-                recs.append(record(f"profile_predict_ms/{m}", end_to_end, "ms", cfg,
+                recs.append(record(f"profile_predict_ms/{m}{suffix}", end_to_end, "ms", cfg,
                                    note="predict_files on one real panorama, both stages, overlays off"))
-            recs.append(record(f"predict_fusion_speedup/{m}", fusion["speedup"], "x", cfg, **fusion,
-                               note="one stage's forward, --no-fuse (reference arithmetic) over the default "
-                                    "(batch norms folded, ReLU / residual adds fused), alternated in one run"))
+            if fusion is not None:
+                recs.append(record(f"predict_fusion_speedup/{m}", fusion["speedup"], "x", cfg, **fusion,
+                                   note="one stage's forward, --no-fuse (reference arithmetic) over the default "
+                                        "(batch norms folded, ReLU / residual adds fused), alternated in one run"))
             fwd = stages["initial"]["forward"] + stages["refine"]["forward"]
-            lines += [f"#### {MODELS[m][0]}, {args.width // 2}x{args.width}, fp32, batch 1", "",
+            how = "fp32" if prec == "fp32" else f"{prec}, channels-last, fused, autocast"
+            lines += [f"#### {MODELS[m][0]}, {args.width // 2}x{args.width}, {how}, batch 1", "",
                       "| layer group | initial stage (ms) | refinement stage (ms) | share of both forwards |",
                       "|---|---:|---:|---:|"]
             for label in stages["initial"]:
@@ -175,9 +195,11 @@ def main(argv: list[str] | None = None) -> int:
                 lines += ["", f"`u2rle predict` on one 2048x1024 JPEG, end to end: {end_to_end:.0f} ms, of which "
                           f"the two forwards {fwd:.0f} ms ({100 * fwd / end_to_end:.0f} %); the rest is decode, "
                           "resize, merge, polygon and JSON."]
-            lines += ["", f"Folding and fusion (the default; `--no-fuse` keeps the reference arithmetic): one stage's "
-                      f"forward {fusion['reference_ms']:.0f} ms unfused against {fusion['fused_ms']:.0f} ms fused, "
-                      f"**{fusion['speedup']:.2f}×**; largest output difference {fusion['max_abs_diff']:.1e}."]
+            if fusion is not None:
+                lines += ["", f"Folding and fusion (the default; `--no-fuse` keeps the reference arithmetic): one "
+                          f"stage's forward {fusion['reference_ms']:.0f} ms unfused against {fusion['fused_ms']:.0f} "
+                          f"ms fused, **{fusion['speedup']:.2f}×**; largest output difference "
+                          f"{fusion['max_abs_diff']:.1e}."]
             lines += ["", "Operators with the most self time, initial stage (torch.profiler, one forward):", "",
                       "| operator | ms |", "|---|---:|", *[f"| `{k}` | {v:.0f} |" for k, v in ops], ""]
     head = (f"<!-- generated by `python benchmarks/profile_predict.py --doc docs/speed.md`; do not edit by hand -->\n\n"

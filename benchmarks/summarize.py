@@ -33,8 +33,8 @@ HEADLINES = [
     ("bf16_floor_diff_px_median", "bf16 vs fp32 floor boundary, median difference at 512 px height", "{:.3f} px"),
     ("train_peak_rss_gb", "training peak memory, {model}, batch {batch}, {input} (target ≤ 4.3 GB)", "{:.2f} GB"),
     ("train_peak_rss_gb/hcm", "training peak memory, {model}, same setting", "{:.2f} GB"),
-    ("train_replicas_speedup/2", "data-parallel training, {replicas} gloo replicas / 1, {model} {input}, global "
-     "batch {global_batch}, one thread each (target ≥ 1.6)", "{:.2f}×"),
+    ("train_replicas_speedup/2", "data-parallel training, {replicas} replicas / 1 ({backend}), {model} {input}, "
+     "global batch {global_batch}, one thread each (target ≥ 1.6)", "{:.2f}×"),
     ("machine_concurrent_scaling/2", "machine ceiling for that: {procs} one-thread processes at once / one alone, "
      "summed fp32 matmul GMAC/s, same run", "{:.2f}×"),
     ("train_replicas_speedup_vs_machine/2", "data-parallel speedup as a fraction of that ceiling", "{:.2f}"),
@@ -75,6 +75,7 @@ HEADLINES = [
     ("predict_vs_horizonnet_ratio/bf16", "the same, both bf16 (target ≥ 2.0){reason}", "{:.2f}×"),
     ("predict_vs_horizonnet_ratio/efficientnet-lite0/fp32", "`u2rle predict` with {u2rle_model} / HorizonNet, both "
      "fp32, same run (target ≥ 2.0)", "{:.2f}×"),
+    ("predict_vs_horizonnet_ratio/efficientnet-lite0/bf16", "the same, both bf16{reason}", "{:.2f}×"),
     ("predict_fusion_speedup/resnet50", "fp32 forward of one stage ({model}), reference arithmetic / batch norms "
      "folded + ReLU and adds fused (the default; outputs within {max_abs_diff:.0e})", "{:.2f}×"),
     ("predict_fusion_speedup/efficientnet-lite0", "the same, {model}", "{:.2f}×"),
