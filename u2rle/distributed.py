@@ -53,6 +53,7 @@ import os
 import threading
 import time
 import traceback
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -345,8 +346,7 @@ def _run_spawned(fn, replicas: int, backend: str, devices: list[str], args: tupl
     store = dist.TCPStore(LOOPBACK, 0, replicas, is_master=True, timeout=TIMEOUT, wait_for_workers=False)
     ctx = mp.get_context("spawn")
     errors = ctx.SimpleQueue()
-    # CPU replicas of one host sum through shared memory (gloo still joins them and broadcasts)
-    host = HostReducer(replicas, ctx, timeout_s=TIMEOUT.total_seconds()) if backend == "gloo" else None
+    host = _host_reducer(replicas, ctx) if backend == "gloo" else None
     procs = [ctx.Process(target=_replica_main, name=f"u2rle-replica-{rank}",
                          args=(fn, args, rank, replicas, backend, devices[rank], store.port, threads, errors,
                                os.getpid(), host))
@@ -381,6 +381,16 @@ def _run_spawned(fn, replicas: int, backend: str, devices: list[str], args: tupl
             if p.is_alive():
                 p.terminate()
                 p.join(timeout=5)
+
+
+def _host_reducer(replicas: int, ctx) -> HostReducer | None:
+    """Shared memory for the CPU replicas' sums (gloo still joins them and broadcasts); where
+    none can be had (a full or missing ``/dev/shm``), every sum goes over gloo instead."""
+    try:
+        return HostReducer(replicas, ctx, timeout_s=TIMEOUT.total_seconds())
+    except (OSError, RuntimeError) as exc:
+        warnings.warn(f"replicas: no shared memory for the sums ({exc}); they go over gloo", stacklevel=3)
+        return None
 
 
 def _child_error(errors, procs, wait_s: float) -> tuple[int, str, str] | None:

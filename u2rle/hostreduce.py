@@ -30,7 +30,9 @@ import torch
 
 __all__ = ["HostReducer"]
 
-SLOT_BYTES = 16 << 20  # 4 M float32 values a chunk; 2 sets x N slots of it shared
+# 1 M float32 values a chunk; 2 sets x N slots of it in shared memory (16 MiB for two replicas,
+# well inside a container's default 64 MiB /dev/shm)
+SLOT_BYTES = 4 << 20
 
 
 class HostReducer:
