@@ -100,7 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="u2rle-serve-bench-") as tmp:
         work = Path(tmp)
         model = _model_folder(work)
-        local = load_predictor(model)
+        # the server's precision and layout rule (auto: bf16 + channels-last where the CPU runs
+        # bf16), so the in-process answers are what a correct server returns bit for bit
+        local = load_predictor(model, precision="auto", channels_last=None)
         expected = [np.asarray(local.predict_image(read_panorama(p), 1.6).to_json()["polygon_m"]) for p in paths]
         payloads = [base64.b64encode(p.read_bytes()).decode() for p in paths]
         port = _free_port()
@@ -158,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = {"clients": args.clients, "requests_per_client": args.requests, "images": len(paths),
            "model": f"resnet18+cphc two stages, {WIDTH // 2}x{WIDTH}, random weights, every column merged",
            "server": "mlflow models serve --env-manager local --workers 1", "server_start_s": round(start_s, 1),
+           "precision": local.precision, "channels_last": local.channels_last,
            "load_avg_1m": os.getloadavg()[0]}
     total = len(results)
     recs = [

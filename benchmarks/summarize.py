@@ -121,7 +121,7 @@ def _context(rec: dict[str, Any], recs: dict[str, dict[str, Any]]) -> dict[str, 
     ctx["precision"] = cfg.get("precision", "?precision")
     load = cfg.get("load_avg_1m", env.get("loadavg_1m"))
     ctx["load"] = f"{load:.1f}" if isinstance(load, (int, float)) else "?"
-    ctx["served_model"] = cfg.get("model", "?model")
+    ctx["served_model"] = cfg.get("model", "?model") + (f", {cfg['precision']}" if cfg.get("precision") else "")
     for side in ("u2rle", "horizonnet"):
         sub = cfg.get(side) or {}
         key = "hn" if side == "horizonnet" else side
