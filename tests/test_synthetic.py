@@ -21,7 +21,7 @@ import shapely
 from shapely.geometry import Point, Polygon
 
 from u2rle import geometry
-from u2rle.data import SampleList, open_dataset
+from u2rle.data import SampleList, open_dataset, parse_data_spec
 from u2rle.data.augment import pano_stretch
 from u2rle.data.render import (
     LABEL_CEILING,
@@ -434,3 +434,25 @@ def test_open_doors_open_only_the_doors_and_never_move_the_ground_truth():
     assert opened >= 8
     with pytest.raises(ValueError, match="open_doors"):
         open_synthetic(n=4, open_doors=1.5)
+
+
+def test_ceiling_range_moves_only_the_ceiling():
+    base = open_synthetic(n=24, seed=7, degrade=False)
+    low = open_synthetic(**parse_data_spec("synthetic:n=24,seed=7,degrade=false,ceiling=2.2:2.5")[2])
+    assert low.ceiling == (2.2, 2.5) and "ceiling=2.2:2.5" in low.description
+    heights = []
+    for i in range(24):
+        (r0, _), (r1, _) = base.room(i), low.room(i)
+        assert np.array_equal(r1.polygon, r0.polygon) and r1.camera_height == r0.camera_height
+        assert 2.2 <= r1.ceiling_height <= 2.5 and low[i].render.key != base[i].render.key
+        fl0, cl0, d0 = base[i].columns(64)
+        fl1, cl1, d1 = low[i].columns(64)
+        assert np.array_equal(d1, d0) and np.array_equal(fl1, fl0)  # the floor boundary is the same room's
+        # a lower ceiling: the ceiling line comes down, exactly as the geometry says
+        np.testing.assert_allclose(np.tan(cl1) * d1, r1.ceiling_height - r1.camera_height, rtol=1e-9)
+        heights.append(r1.ceiling_height)
+    assert np.std(heights) > 0.05  # drawn, not pinned
+    assert open_synthetic(n=24, seed=7, degrade=False, ceiling=[2.2, 2.5]).room(3)[0].ceiling_height == heights[3]
+    for bad in ("2.5", "1.5:2.4", "2.6:2.4", "a:b"):
+        with pytest.raises(ValueError, match="ceiling"):
+            open_synthetic(n=4, ceiling=bad)

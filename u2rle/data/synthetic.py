@@ -653,6 +653,7 @@ def generate_room(
     appearance: BankRef | None = None,
     clutter: str = "basic",
     open_doors: float = 0.0,
+    ceiling: tuple[float, float] | None = None,
 ) -> tuple[Room, dict[str, Any]]:
     """Draw one room from ``rng``: a :class:`~u2rle.data.render.Room` and its metadata.
 
@@ -663,6 +664,9 @@ def generate_room(
     homes hold (:func:`_home_clutter`, ceiling fans, brighter windows) from a sixth child.
     ``open_doors``: the share of doors that stand open onto a lit neighbouring room
     (:func:`_open_some_doors`, a seventh child), the layout closing across the doorway.
+    ``ceiling``: ``(lo, hi)`` metres, the ceiling height drawn uniformly there by an eighth
+    child instead of the default mixture (the default's draws are still made, so the camera,
+    the shape and everything else stay those of the same room).
     """
     if clutter not in CLUTTER:
         raise ValueError(f"unknown clutter {clutter!r}; choose one of {', '.join(CLUTTER)}")
@@ -685,6 +689,9 @@ def generate_room(
     cam_h = float(geo.uniform(*CAMERA_HEIGHT_M))
     hc = float(geo.uniform(2.35, 2.8) if geo.random() < 0.7 else geo.uniform(2.8, CEILING_HEIGHT_M[1]))
     hc = max(hc, CEILING_HEIGHT_M[0])
+    if ceiling is not None:
+        (height_rng,) = rng.spawn(1)
+        hc = float(height_rng.uniform(*ceiling))
     cam = _place_camera(geo, shape, prof.centred)
     angle = float(geo.uniform(-np.pi, np.pi))
 
@@ -820,11 +827,14 @@ class SyntheticDataset(SampleList):
         camera: str = "basic",
         clutter: str = "basic",
         open_doors: float = 0.0,
+        ceiling: tuple[float, float] | None = None,
     ) -> None:
         extra = f" appearance={appearance.key} ratio={appearance.ratio}" if appearance else ""
         super().__init__((), description=f"synthetic {profile} {split} seed={seed}{extra}"
                          + (f" far_frac={far_frac:g}" if far_frac else "")
-                         + (f" open_doors={open_doors:g}" if open_doors else ""))
+                         + (f" open_doors={open_doors:g}" if open_doors else "")
+                         + (f" ceiling={ceiling[0]:g}:{ceiling[1]:g}" if ceiling else ""))
+        self.ceiling = ceiling
         self.appearance, self.appearance_rooms, self.camera = appearance, appearance_rooms, camera
         self.clutter, self.open_doors = clutter, float(open_doors)
         self.n, self.seed, self.profile, self.split = n, seed, profile, split
@@ -856,7 +866,7 @@ class SyntheticDataset(SampleList):
         if hit is None:
             rng = np.random.default_rng([self.seed, self.stream, index])
             hit = generate_room(rng, self.room_profile(index), self.furniture, self.room_types, self.appearance,
-                                self.clutter, self.open_doors)
+                                self.clutter, self.open_doors, self.ceiling)
             if len(self._rooms) >= ROOM_CACHE_SIZE:
                 self._rooms.pop(next(iter(self._rooms)))
             self._rooms[index] = hit
@@ -899,6 +909,8 @@ class SyntheticDataset(SampleList):
             params["clutter"] = self.clutter
         if self.open_doors:
             params["open_doors"] = self.open_doors
+        if self.ceiling:
+            params["ceiling"] = list(self.ceiling)
         key = json.dumps(params, sort_keys=True)
         meta.update(split=self.split, index=i, seed=self.seed)
         return LayoutSample(
@@ -934,6 +946,7 @@ def open_synthetic(
     camera: str = "basic",
     clutter: str = "basic",
     open_doors: float = 0.0,
+    ceiling: str | Sequence[float] | None = None,
 ) -> SyntheticDataset:
     """The synthetic dataset (lazy).
 
@@ -972,6 +985,9 @@ def open_synthetic(
         open_doors: the share of doors that stand open onto a lit neighbouring room, its
             floor showing through the doorway (0, the default: every door closed); the
             layout closes across the doorway.
+        ceiling: ``"LO:HI"`` (or a pair), ceiling heights in metres drawn uniformly in
+            ``[LO, HI]`` instead of the default mixture (70 % in 2.35–2.8 m, the rest up to
+            3.5 m); everything else about each room stays as drawn without it.
     """
     if not isinstance(n, (int, np.integer)) or n < 0:
         raise ValueError(f"n must be a non-negative integer, got {n!r}")
@@ -998,6 +1014,7 @@ def open_synthetic(
         raise ValueError(f"camera must be 'basic' or 'real', got {camera!r}")
     if isinstance(open_doors, bool) or not isinstance(open_doors, (int, float)) or not 0.0 <= open_doors <= 1.0:
         raise ValueError(f"open_doors must be a number in [0, 1], got {open_doors!r}")
+    ceiling_range = None if ceiling is None else _ceiling_range(ceiling)
     ref, bank_rooms = None, ()
     if appearance is not None:
         ref, bank_rooms = _bank_ref(appearance, appearance_ratio, appearance_split, appearance_rooms,
@@ -1019,7 +1036,20 @@ def open_synthetic(
         camera,
         clutter,
         float(open_doors),
+        ceiling_range,
     )
+
+
+def _ceiling_range(value: str | Sequence[float]) -> tuple[float, float]:
+    """``"LO:HI"`` or ``(lo, hi)`` as a checked ceiling-height range in metres."""
+    try:
+        lo, hi = (float(v) for v in (value.split(":") if isinstance(value, str) else value))
+    except (TypeError, ValueError):
+        raise ValueError(f"ceiling must be 'LO:HI' in metres (e.g. 2.2:2.6), got {value!r}") from None
+    low = CAMERA_HEIGHT_M[1] + 0.3  # the highest camera keeps 0.3 m below the ceiling
+    if not low <= lo <= hi <= 2 * CEILING_HEIGHT_M[1]:
+        raise ValueError(f"ceiling {value!r}: need {low:g} <= LO <= HI <= {2 * CEILING_HEIGHT_M[1]:g} m")
+    return lo, hi
 
 
 def _bank_ref(source: str, ratio: float, split: str, rooms: Sequence[str] | str | None,
