@@ -73,11 +73,12 @@ def _worker(rank: int, world: int, global_bn: bool, ddp: bool, host: HostReducer
         os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
         dist.init_process_group("gloo", rank=rank, world_size=world)
         set_host_reducer(host.bind(rank) if host is not None else None)
-        if global_bn:
+        if global_bn and ddp:  # what replicas: N trains (Replica.wrap: the shared-memory hook when a reducer is set)
+            model = Replica(rank, world).wrap(model)
+        elif global_bn:
             model = convert_batchnorm(model, cuda=False)
-        if ddp:  # as Replica.wrap does (which adds the shared-memory hook when a reducer is set)
-            model = Replica(rank, world).wrap(model) if global_bn else \
-                torch.nn.parallel.DistributedDataParallel(model, forward_sync_buffers=False)
+        elif ddp:
+            model = torch.nn.parallel.DistributedDataParallel(model, forward_sync_buffers=False)
         dist.barrier()
     out.put(_step_time(model, x, steps))
     if dist.is_initialized():

@@ -143,8 +143,10 @@ def main(argv: list[str] | None = None) -> int:
     recs, lines = [], []
     with tempfile.TemporaryDirectory(prefix="u2rle-profile-") as tmp_s:
         tmp = Path(tmp_s)
-        for m, prec in ((m, p) for m in args.models.split(",") for p in precisions):
-            ck = _checkpoints(tmp, args.width, m)
+        models = args.models.split(",")
+        checkpoints = {m: _checkpoints(tmp, args.width, m) for m in models}  # one pair a model, every precision
+        for m, prec in ((m, p) for m in models for p in precisions):
+            ck = checkpoints[m]
             pred = Predictor(ck["initial"], ck["refine"], precision=prec, channels_last=None, always_refine=True)
             x = torch.rand(1, 3, args.width // 2, args.width)
             if pred.channels_last:

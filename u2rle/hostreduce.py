@@ -55,7 +55,6 @@ class HostReducer:
         self.rank: int | None = None
         self.alive: Callable[[], bool] = lambda: True
         self._ops = 0
-        self._views: dict[torch.dtype, list[list[torch.Tensor]]] = {}  # [set][rank] slots typed as dtype
 
     def bind(self, rank: int, alive: Callable[[], bool] | None = None) -> HostReducer:
         """This process is replica ``rank``; ``alive()`` (optional) says whether its peers
@@ -70,7 +69,6 @@ class HostReducer:
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
         state["alive"] = None  # the launcher's closure stays with it
-        state["_views"] = {}
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -88,7 +86,7 @@ class HostReducer:
         for start in range(0, flat.numel(), chunk):
             part = flat[start:start + chunk]
             k = part.numel()
-            slots = [v[:k] for v in self._typed(flat.dtype)[self._ops % 2]]
+            slots = [self.buf[self._ops % 2, r].view(flat.dtype)[:k] for r in range(self.world)]
             self._ops += 1
             slots[self.rank].copy_(part)
             self._barrier()
@@ -98,12 +96,6 @@ class HostReducer:
         if flat.data_ptr() != t.data_ptr():
             t.copy_(flat.view_as(t))
         return t
-
-    def _typed(self, dtype: torch.dtype) -> list[list[torch.Tensor]]:
-        views = self._views.get(dtype)
-        if views is None:
-            views = self._views[dtype] = [[self.buf[s, r].view(dtype) for r in range(self.world)] for s in range(2)]
-        return views
 
     def _barrier(self) -> None:
         me = self.rank
