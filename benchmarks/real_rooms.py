@@ -894,7 +894,8 @@ def _plot(results: dict[str, Any], path: Path) -> None:
 
 def _run_label(results: dict[str, Any]) -> str:
     p = results["protocol"]
-    return f"{_encoder_label(p)}, seed {p.get('seed', 0)}"
+    options = f", rooms with {p['synthetic_options']}" if p.get("synthetic_options") else ""
+    return f"{_encoder_label(p)}, seed {p.get('seed', 0)}{options}"
 
 
 def _pretrain_points(results: dict[str, Any]) -> list[dict[str, Any]]:
