@@ -471,10 +471,52 @@ def case_efficiency(args) -> list[dict]:
     ]
 
 
+def case_train_precision(args) -> list[dict]:
+    """Training steps in fp32 against bf16 autocast, alternated in one run: the initial
+    stage (CPHC, LSTM 128) of the encoders the real-room recipes train, at 256x512, batch 4,
+    forward + backward + Adam, the threads this process has. bf16 as ``--precision bf16``
+    trains it (autocast on the CPU, fp32 weights, loss in fp32)."""
+    from u2rle.runtime import autocast_context, bf16_support
+
+    w, h, batch = args.width, args.width // 2, 4
+    cpu = torch.device("cpu")
+    recs = []
+    for backbone in ("efficientnet-lite0", "resnet18"):
+        steps = {}
+        for prec in ("fp32", "bf16"):
+            torch.manual_seed(0)
+            model = build_model(stage="initial", backbone=backbone, compression="cphc", rnn_hidden=128, rnn_layers=1)
+            opt = torch.optim.Adam(model.parameters(), 1e-4)
+            x, tgt = torch.rand(batch, 3, h, w), _targets(batch, w)
+
+            def step(model=model, opt=opt, x=x, tgt=tgt, prec=prec):
+                model.train()
+                opt.zero_grad(set_to_none=True)
+                with autocast_context(cpu, prec):
+                    out = model(x)
+                loss, _ = initial_loss({k: v.float() for k, v in out.items()}, tgt)
+                loss.backward()
+                opt.step()
+
+            step()  # warm-up (oneDNN primitives)
+            steps[prec] = step
+        runs = {p: [] for p in steps}
+        for _ in range(args.repeats):  # alternated, so drifts of a shared host hit both alike
+            for p, step in steps.items():
+                runs[p] += timed(step, 1)
+        cfg = {"backbone": backbone, "compression": "cphc", "input": f"{h}x{w}", "batch": batch, "optimizer": "adam",
+               "threads": torch.get_num_threads(), "bf16_in_hardware": bf16_support(cpu)}
+        rate = {p: batch / median(t) for p, t in runs.items()}
+        recs += [record(f"train_step_samples_per_s/{backbone}/{p}", rate[p], "samples/s", {**cfg, "precision": p},
+                        runs=runs[p]) for p in runs]
+        recs.append(record(f"train_bf16_speedup/{backbone}", rate["bf16"] / rate["fp32"], "x", cfg))
+    return recs
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("case", choices=["speed", "two_stage", "train_memory", "loader", "model_cost", "replicas",
-                                         "efficiency"])
+                                         "efficiency", "train_precision"])
     ap.add_argument("--backbone", default="resnet50", choices=["resnet18", "resnet34", "resnet50"])
     ap.add_argument("--compression", default="cphc", choices=["hcm", "cphc", "cphc-attn"])
     ap.add_argument("--width", type=int, default=1024)
@@ -486,7 +528,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     recs = {"speed": case_speed, "two_stage": case_two_stage, "train_memory": case_train_memory,
             "loader": case_loader, "model_cost": case_model_cost, "replicas": case_replicas,
-            "efficiency": case_efficiency}[args.case](args)
+            "efficiency": case_efficiency, "train_precision": case_train_precision}[args.case](args)
     emit(recs, args.out)
     return 0
 

@@ -68,6 +68,8 @@ def cases(quick: bool, horizonnet: str | None = None, hn_python: str | None = No
         ("train_replicas", ["bench_models.py", "replicas", "--replicas", "2"], False),
         # model MAC/s against the machine's measured fp32 / bf16 matmul peak, same run and threads
         ("efficiency", ["bench_models.py", "efficiency", "--width", "1024", *r], False),
+        # training in fp32 against bf16 autocast (the real-room recipes' encoders), alternated
+        ("train_precision", ["bench_models.py", "train_precision", "--width", "512", *r], False),
         ("render", ["bench_render.py", "--width", "1024", "--n", "20" if quick else "40"], False),
         ("render_real", ["bench_render.py", "--width", "1024", "--n", "20" if quick else "40", "--appearance",
                          f"zind:{zind_sample()}"],
