@@ -109,7 +109,7 @@ def _stage_cfg(stage: str, data: str, args: argparse.Namespace, epochs: int, lr:
         "stage": stage, "data": data, "width": args.width,
         "model": {"backbone": args.backbone, "pretrained": args.pretrained, "compression": "cphc",
                   "rnn_hidden": 128, "rnn_layers": 1},
-        "optim": optim, "workers": 0,
+        "optim": optim, "workers": 0, "precision": args.precision,
         "seed": args.seed, "augment": {"photometric": photometric}, "init_checkpoint": init, "log_every": 50,
         "max_val_samples": args.val_size,
         # the arms are scored on their last.pt; best.pt only needs a defined metric (the
@@ -154,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the fine-tune's encoder learning rate is --ft-lr x this (optim.encoder_lr_mult)")
     ap.add_argument("--ft-freeze-bn", action="store_true",
                     help="the fine-tune keeps the encoder's batch-norm statistics (optim.freeze_encoder_bn)")
+    ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
+                    help="training precision of every stage (bf16: autocast, where the CPU runs it in hardware)")
     ap.add_argument("--seed", type=int, default=0,
                     help="seed of the synthetic rooms and of training (weights, sample order, augmentation); "
                          "a replicate of a recipe differs only in it")
@@ -251,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         "pretrained": args.pretrained, "seed": args.seed, "refine_init": args.refine_init,
         "refine_far_frac": args.refine_far_frac, "refine_floor_weight": args.refine_floor_weight,
         **({"synthetic_options": args.synthetic_options} if args.synthetic_options else {}),
+        **({"precision": args.precision} if args.precision != "fp32" else {}),
     }
     base = (f"synthetic:n={args.n},seed={args.seed},val_size={args.val_size},test_size={args.val_size},"
             f"clutter=home,camera=real,{args.synthetic_options + ',' if args.synthetic_options else ''}"
@@ -895,7 +898,8 @@ def _plot(results: dict[str, Any], path: Path) -> None:
 def _run_label(results: dict[str, Any]) -> str:
     p = results["protocol"]
     options = f", rooms with {p['synthetic_options']}" if p.get("synthetic_options") else ""
-    return f"{_encoder_label(p)}, seed {p.get('seed', 0)}{options}"
+    precision = f", trained in {p['precision']}" if p.get("precision", "fp32") != "fp32" else ""
+    return f"{_encoder_label(p)}, seed {p.get('seed', 0)}{options}{precision}"
 
 
 def _pretrain_points(results: dict[str, Any]) -> list[dict[str, Any]]:
