@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from common import zind_sample  # noqa: E402
+from common import ZIND_OPTIONS, zind_sample  # noqa: E402
 
 from u2rle.config import from_dict, load_yaml, to_dict  # noqa: E402
 from u2rle.evaluate import cached_predictions  # noqa: E402
@@ -37,9 +37,8 @@ from u2rle.plots import plot_depth_error  # noqa: E402
 from u2rle.tables import load_paper_tables, metrics_table, paper_table  # noqa: E402
 from u2rle.train import TrainConfig, train  # noqa: E402
 
-# the sample's by-room split used here: train rooms 01, 02, 05, 07 (6 panos), validation
-# room 08 (1 pano), held-out room 06 (12 panos: kitchen, dining, hallway, living room)
-ZIND_OPTIONS = "selection=all,require_flat_ceiling=false,val_fraction=0.15,test_fraction=0.35,split_seed=2"
+# the sample's by-room split used here (common.ZIND_OPTIONS): train rooms 01, 02, 05, 07 (6 panos),
+# validation room 08 (1 pano), held-out room 06 (12 panos: kitchen, dining, hallway, living room)
 
 
 def _run_ablation(storage: Path, name: str) -> Path:

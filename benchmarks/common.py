@@ -26,7 +26,9 @@ def zind_sample() -> Path:
 
 # the held-out protocol of docs/results.md on the ZInD sample: every panorama of a room (not only
 # the primary one), split by complete room; the test split is room 06 (12 panoramas)
-ZIND_OPTIONS = "selection=all,require_flat_ceiling=false,val_fraction=0.15,test_fraction=0.35,split_seed=2"
+ZIND_SPLIT = {"selection": "all", "require_flat_ceiling": False, "val_fraction": 0.15, "test_fraction": 0.35,
+              "split_seed": 2}  # keyword arguments of u2rle.data.zind.open_zind
+ZIND_OPTIONS = ",".join(f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in ZIND_SPLIT.items())
 
 
 def cpu_model() -> str:

@@ -41,16 +41,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from common import zind_sample  # noqa: E402
+from common import ZIND_SPLIT, zind_sample  # noqa: E402
 
 from u2rle import geometry  # noqa: E402
 from u2rle.data.zind import open_zind  # noqa: E402
 from u2rle.floorplan import METHOD_DP, floor_plan  # noqa: E402
 from u2rle.metrics import iou_2d  # noqa: E402
 
-# the by-room split of benchmarks/accuracy.py (held-out: complete room 06, 12 panos)
-ZIND_OPTIONS = {"selection": "all", "require_flat_ceiling": False, "val_fraction": 0.15, "test_fraction": 0.35,
-                "split_seed": 2}
 DETAIL_M = 0.05  # annotation detail for the corner count (Douglas-Peucker tolerance)
 BINS = ("<=-3", "-2", "-1", "0", "+1", "+2", ">=+3")
 NOTES = re.compile(r"<!-- notes:start.*?<!-- notes:end -->", re.S)
@@ -227,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, help="also write every number here")
     args = ap.parse_args(argv)
 
-    every = open_zind(args.zind, **ZIND_OPTIONS)
+    every = open_zind(args.zind, **ZIND_SPLIT)
     conditions: dict[str, dict[str, Any]] = {}
     per_pano: dict[str, list[dict[str, Any]]] = {}
     for width in (1024, 256):
@@ -249,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         label, _, rest = spec.partition("=")
         ckpt, _, split = rest.partition(":")
         split = split or "all"
-        samples = every if split == "all" else open_zind(args.zind, split=split, **ZIND_OPTIONS)
+        samples = every if split == "all" else open_zind(args.zind, split=split, **ZIND_SPLIT)
         rows, width = model_rows(samples, Path(ckpt))
         name = f"model: {label} ({width} columns, {split} panos)"
         per_pano[name] = rows
