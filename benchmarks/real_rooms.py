@@ -873,9 +873,12 @@ def _iou_figure(lines: list[tuple[list[int], list[float], str, str, str]], path:
     ax.set_xlabel("training samples seen (both stages)")
     ax.set_ylabel("2D IoU on held-out ZInD rooms (%)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    if sum(not label.startswith("_") for *_, label in lines) > 8:  # below the axes, where it hides no point
+        ax.legend(fontsize=6.5, loc="upper left", bbox_to_anchor=(0.0, -0.16))  # the saved canvas grows to it
+    else:
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -899,7 +902,8 @@ def _run_label(results: dict[str, Any]) -> str:
     p = results["protocol"]
     options = f", rooms with {p['synthetic_options']}" if p.get("synthetic_options") else ""
     precision = f", trained in {p['precision']}" if p.get("precision", "fp32") != "fp32" else ""
-    return f"{_encoder_label(p)}, seed {p.get('seed', 0)}{options}{precision}"
+    rooms = f", {p['n']} rooms an epoch" if p.get("n") else ""
+    return f"{_encoder_label(p)}, seed {p.get('seed', 0)}{rooms}{options}{precision}"
 
 
 def _pretrain_points(results: dict[str, Any]) -> list[dict[str, Any]]:
@@ -907,18 +911,34 @@ def _pretrain_points(results: dict[str, Any]) -> list[dict[str, Any]]:
     return sorted((q for q in results["points"] if q["arm"] == "real"), key=lambda q: q["samples_seen"])
 
 
+def _cooled_points(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """The anneal arms' points: the ``real`` arm's end trained on on its own synthetic rooms with the
+    learning rate decaying to 0 (never the ``mix`` arm, whose data holds real panoramas), by samples seen."""
+    return sorted((q for q in results["points"] if q.get("from_arm") == "real" and q["arm"] != "mix"
+                   and " + " not in q.get("data", "")), key=lambda q: q["samples_seen"])
+
+
+def _arm_label(q: dict[str, Any]) -> str:
+    if q["arm"] == "real":
+        return "real, constant rate"
+    return f"{q['arm']}, cosine to 0 from real epoch {q['from_real_epoch']}"
+
+
 def _compare_markdown(runs: list[dict[str, Any]], dirs: list[Path]) -> str:
-    """One row per run and scored epoch of its ``real`` arm: the three stages' held-out 2D IoU."""
+    """One row per run and scored epoch of its ``real`` arm, then of its anneal arms: the three stages'
+    held-out 2D IoU."""
     lines = ["# Real rooms: encoders side by side", "",
              "Held-out ZInD sample rooms (never trained on, never in the appearance bank); each run's "
-             "`real` arm (synthetic rooms wearing real appearance), merged with the paper's 0.2 m / 5 m policy. "
-             "Folders: " + ", ".join(f"`{d.name}`" for d in dirs) + ".", "",
-             "| encoder | epoch | samples seen (both stages) | initial % | refinement alone % | merged % "
+             "`real` arm (synthetic rooms wearing real appearance) and the anneal arms that continue it on the "
+             "same rooms, merged with the paper's 0.2 m / 5 m policy. "
+             "Folders: " + ", ".join(f"`{'/'.join(d.parts[-2:])}`" for d in dirs) + ".", "",
+             "| run | arm | epoch | samples seen (both stages) | initial % | refinement alone % | merged % "
              "| refinement - initial (points) | merged - initial (points) | depth err 1-4 m, merged (m) |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for res in runs:
-        for q in _pretrain_points(res):
-            lines.append(f"| {_run_label(res)} | {q['epoch']} | {q['samples_seen']} | {100 * q['iou2d_initial']:.1f} "
+        for q in _pretrain_points(res) + _cooled_points(res):
+            lines.append(f"| {_run_label(res)} | {_arm_label(q)} | {q['epoch']} | {q['samples_seen']} "
+                         f"| {100 * q['iou2d_initial']:.1f} "
                          f"| {100 * q['iou2d_refine']:.1f} | {100 * q['iou2d']:.1f} "
                          f"| {100 * (q['iou2d_refine'] - q['iou2d_initial']):+.1f} "
                          f"| {100 * (q['iou2d'] - q['iou2d_initial']):+.1f} | {q['depth_err_1_4m']:.3f} |")
@@ -926,7 +946,8 @@ def _compare_markdown(runs: list[dict[str, Any]], dirs: list[Path]) -> str:
 
 
 def _compare_plot(runs: list[dict[str, Any]], path: Path) -> None:
-    """Held-out 2D IoU (initial, refinement alone, merged) against samples seen, one colour a run."""
+    """Held-out 2D IoU (initial, refinement alone, merged) against samples seen, one colour a run: the
+    ``real`` arm's epochs as lines, its anneal arms' ends as markers."""
     colours = itertools.cycle(["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"])
     lines = []
     for res, colour in zip(runs, colours, strict=False):  # the cycle never ends
@@ -936,6 +957,12 @@ def _compare_plot(runs: list[dict[str, Any]], path: Path) -> None:
                                   ("iou2d", "s:", "merged")):
             if pts:
                 lines.append((x, [100 * q[key] for q in pts], style, colour, f"{label}: {stage}"))
+        cooled = _cooled_points(res)
+        for k, (key, style) in enumerate((("iou2d_initial", "o"), ("iou2d_refine", "x"), ("iou2d", "s"))):
+            if cooled:  # markers without a line: a schedule of its own; one legend entry for the three
+                lines.append(([q["samples_seen"] for q in cooled], [100 * q[key] for q in cooled], style, colour,
+                              f"{label}: learning rate cooled (o initial, x refinement, s merged)" if k == 0
+                              else "_nolegend_"))
     _iou_figure(lines, path, size=(7, 4.5))
 
 

@@ -67,27 +67,39 @@ def test_report_prints_the_hires_and_inference_rows(rr):
 
 
 def test_compare_table_and_plot_of_two_encoders(rr, tmp_path):
-    def run(backbone, pretrained, points):
-        return {"protocol": {"backbone": backbone, "pretrained": pretrained, "seed": 1},
-                "points": [{"arm": "real", "epoch": e, "samples_seen": 600 * e, "iou2d": m, "iou2d_initial": i,
-                            "iou2d_refine": r, "depth_err_1_4m": 0.5} for e, (i, r, m) in enumerate(points, 1)]
-                + [{"arm": "ft", "epoch": 1, "samples_seen": 9999, "iou2d": 0.9, "iou2d_initial": 0.9,
-                    "iou2d_refine": 0.9, "depth_err_1_4m": 0.1}]}
+    def point(arm, epoch, seen, i, r, m, **extra):
+        return {"arm": arm, "epoch": epoch, "samples_seen": seen, "iou2d": m, "iou2d_initial": i,
+                "iou2d_refine": r, "depth_err_1_4m": 0.5, **extra}
 
+    def run(backbone, pretrained, points, **protocol):
+        return {"protocol": {"backbone": backbone, "pretrained": pretrained, "seed": 1, **protocol},
+                "points": [point("real", e, 600 * e, i, r, m) for e, (i, r, m) in enumerate(points, 1)]
+                + [point("ft", 1, 9999, 0.9, 0.9, 0.9)]}
+
+    lite = run("efficientnet-lite0", "imagenet", [(0.48, 0.45, 0.49), (0.60, 0.61, 0.62)], n=300, precision="bf16")
+    # an anneal arm continues the real arm on its own rooms (kept); the mix arm's data holds real panoramas (not)
+    lite["points"] += [point("mix", 1, 1900, 0.8, 0.8, 0.8, from_arm="real", from_real_epoch=2,
+                             data="synthetic:n=300 + 17*zind:x"),
+                       point("anneal", 1, 1800, 0.63, 0.655, 0.64, from_arm="real", from_real_epoch=2,
+                             data="synthetic:n=300")]
     dirs = []
-    for name, res in (("a", run("efficientnet-lite0", "imagenet", [(0.48, 0.45, 0.49), (0.60, 0.61, 0.62)])),
-                      ("b", run("resnet18", None, [(0.39, 0.41, 0.39)]))):
+    for name, res in (("a", lite), ("b", run("resnet18", None, [(0.39, 0.41, 0.39)]))):
         (tmp_path / name).mkdir()
         (tmp_path / name / "results.json").write_text(__import__("json").dumps(res))
         dirs.append(str(tmp_path / name))
     assert rr.main(["--compare", *dirs, "--out", str(tmp_path / "cmp")]) == 0
     md = (tmp_path / "cmp" / "compare.md").read_text()
     rows = [ln for ln in md.splitlines() if ln.startswith("| efficientnet") or ln.startswith("| ResNet")]
-    # the real arm's epochs only (the fine-tune's point is not a pre-training point), differences by hand
+    # the real arm's epochs, then the anneal arm (neither the fine-tune nor the mix arm is synthetic
+    # pre-training); differences by hand
+    lite_label = "efficientnet-lite0 from imagenet weights, seed 1, 300 rooms an epoch, trained in bf16"
     assert rows == [
-        "| efficientnet-lite0 from imagenet weights, seed 1 | 1 | 600 | 48.0 | 45.0 | 49.0 | -3.0 | +1.0 | 0.500 |",
-        "| efficientnet-lite0 from imagenet weights, seed 1 | 2 | 1200 | 60.0 | 61.0 | 62.0 | +1.0 | +2.0 | 0.500 |",
-        "| ResNet-18 from random init, seed 1 | 1 | 600 | 39.0 | 41.0 | 39.0 | +2.0 | +0.0 | 0.500 |",
+        f"| {lite_label} | real, constant rate | 1 | 600 | 48.0 | 45.0 | 49.0 | -3.0 | +1.0 | 0.500 |",
+        f"| {lite_label} | real, constant rate | 2 | 1200 | 60.0 | 61.0 | 62.0 | +1.0 | +2.0 | 0.500 |",
+        f"| {lite_label} | anneal, cosine to 0 from real epoch 2 | 1 | 1800 | 63.0 | 65.5 | 64.0 | +2.5 | +1.0 "
+        "| 0.500 |",
+        "| ResNet-18 from random init, seed 1 | real, constant rate | 1 | 600 | 39.0 | 41.0 | 39.0 | +2.0 | +0.0 "
+        "| 0.500 |",
     ]
     assert (tmp_path / "cmp" / "compare_iou_vs_samples.png").stat().st_size > 10_000
 
