@@ -912,7 +912,7 @@ def _pretrain_points(results: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def _cooled_points(results: dict[str, Any]) -> list[dict[str, Any]]:
-    """The anneal arms' points: the ``real`` arm's end trained on on its own synthetic rooms with the
+    """The anneal arms' points: the ``real`` arm's end trained further on its own synthetic rooms with the
     learning rate decaying to 0 (never the ``mix`` arm, whose data holds real panoramas), by samples seen."""
     return sorted((q for q in results["points"] if q.get("from_arm") == "real" and q["arm"] != "mix"
                    and " + " not in q.get("data", "")), key=lambda q: q["samples_seen"])
