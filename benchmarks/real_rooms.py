@@ -914,8 +914,8 @@ def _pretrain_points(results: dict[str, Any]) -> list[dict[str, Any]]:
 def _cooled_points(results: dict[str, Any]) -> list[dict[str, Any]]:
     """The anneal arms' points: the ``real`` arm's end trained further on its own synthetic rooms with the
     learning rate decaying to 0 (never the ``mix`` arm, whose data holds real panoramas), by samples seen."""
-    return sorted((q for q in results["points"] if q.get("from_arm") == "real" and q["arm"] != "mix"
-                   and " + " not in q.get("data", "")), key=lambda q: q["samples_seen"])
+    return sorted((q for q in results["points"] if q.get("from_arm") == "real" and " + " not in q.get("data", "")),
+                  key=lambda q: q["samples_seen"])
 
 
 def _arm_label(q: dict[str, Any]) -> str:
@@ -958,11 +958,12 @@ def _compare_plot(runs: list[dict[str, Any]], path: Path) -> None:
             if pts:
                 lines.append((x, [100 * q[key] for q in pts], style, colour, f"{label}: {stage}"))
         cooled = _cooled_points(res)
-        for k, (key, style) in enumerate((("iou2d_initial", "o"), ("iou2d_refine", "x"), ("iou2d", "s"))):
-            if cooled:  # markers without a line: a schedule of its own; one legend entry for the three
-                lines.append(([q["samples_seen"] for q in cooled], [100 * q[key] for q in cooled], style, colour,
-                              f"{label}: learning rate cooled (o initial, x refinement, s merged)" if k == 0
-                              else "_nolegend_"))
+        if cooled:  # markers without a line: a schedule of its own; one legend entry for the three
+            x = [q["samples_seen"] for q in cooled]
+            for key, style, legend in (("iou2d_initial", "o", f"{label}: learning rate cooled (o initial, "
+                                        "x refinement, s merged)"), ("iou2d_refine", "x", "_nolegend_"),
+                                       ("iou2d", "s", "_nolegend_")):
+                lines.append((x, [100 * q[key] for q in cooled], style, colour, legend))
     _iou_figure(lines, path, size=(7, 4.5))
 
 
