@@ -5,7 +5,9 @@ and the encoder learning-rate / batch-norm options of fine-tuning."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -111,6 +113,34 @@ def test_same_padding_is_tensorflows():
     x[..., 0] = 0.0  # the column that wraps around to the right
     ref = torch.nn.functional.conv2d(torch.nn.functional.pad(x, (0, 1, 0, 1)), conv.weight, stride=2)
     assert torch.allclose(conv(x), ref, atol=1e-6)
+
+
+@pytest.mark.parametrize("kernel,stride", [(3, 1), (5, 1), (3, 2), (5, 2)])
+def test_same_wrap_conv_without_the_copy_is_its_definition(kernel, stride):
+    # reference: the input padded by numpy (zeros in height, wrapped in width), then convolved
+    gen = torch.Generator().manual_seed(kernel * 10 + stride)
+    for h, w, groups, channels_last in itertools.product((2, 3, 4, 7, 8, 16), (2, 3, 5, 8, 9, 16, 33), (1, 4),
+                                                         (False, True)):
+        x = torch.randn(2, 4, h, w, dtype=torch.float64, generator=gen)
+        weight = torch.randn(6 if groups == 1 else 4, 4 // groups, kernel, kernel, dtype=torch.float64, generator=gen)
+        bias = torch.randn(weight.shape[0], dtype=torch.float64, generator=gen)
+        (top, bottom), (left, right) = same_pad(h, kernel, stride), same_pad(w, kernel, stride)
+        padded = np.pad(np.pad(x.numpy(), ((0, 0), (0, 0), (top, bottom), (0, 0))), ((0, 0), (0, 0), (0, 0),
+                                                                                     (left, right)), mode="wrap")
+        ref = torch.nn.functional.conv2d(torch.from_numpy(padded), weight, bias, stride, 0, 1, groups)
+        if channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        with torch.no_grad():  # the windows
+            out = effnet.same_wrap_conv2d(x, weight, bias, stride, groups)
+        case = (h, w, groups, channels_last)
+        assert out.shape == ref.shape, case
+        assert torch.allclose(out, ref, rtol=0, atol=1e-12), case
+        if channels_last and min(out.shape[-2:]) > 1:
+            assert out.is_contiguous(memory_format=torch.channels_last), case
+        if w >= right:  # the padded copy (gradients recorded) wraps at most once
+            x.requires_grad_(True)
+            assert torch.allclose(effnet.same_wrap_conv2d(x, weight, bias, stride, groups), ref, rtol=0,
+                                  atol=1e-12), case
 
 
 @pytest.mark.parametrize("compression", ["hcm", "cphc", "cphc-attn"])

@@ -106,8 +106,90 @@ def same_pad(size: int, kernel: int, stride: int) -> tuple[int, int]:
     return total // 2, total - total // 2
 
 
+def _layout(t: torch.Tensor) -> torch.memory_format:
+    """The memory format ``t`` is laid out in (channels-last or contiguous)."""
+    cl = t.dim() == 4 and t.is_contiguous(memory_format=torch.channels_last) and not t.is_contiguous()
+    return torch.channels_last if cl else torch.contiguous_format
+
+
+def _window(x: torch.Tensor, rows: tuple[int, int], cols: tuple[int, int]) -> torch.Tensor:
+    """Input rows ``[r0, r1)`` (zeros outside ``[0, H)``) and columns ``[c0, c1)`` taken
+    modulo ``W``: ``(B, C, H, W) -> (B, C, r1 - r0, c1 - c0)``."""
+    h, w = x.shape[-2:]
+    (r0, r1), (c0, c1) = rows, cols
+    x = x[..., max(r0, 0):min(r1, h), :]
+    x = x[..., c0:c1] if 0 <= c0 and c1 <= w else x.index_select(-1, torch.arange(c0, c1, device=x.device) % w)
+    return F.pad(x, (0, 0, max(-r0, 0), max(r1 - h, 0)))
+
+
+def same_wrap_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: int,
+                     groups: int) -> torch.Tensor:
+    """A convolution with TensorFlow "SAME" padding, circular in width and zeros in height.
+
+    ``(B, Cin, H, W) -> (B, Cout, ceil(H / s), ceil(W / s))``: by definition the convolution
+    of the input padded by :func:`same_pad` in each axis, the width by wrapping around, which
+    is what runs wherever a gradient is recorded. Without one (inference) the padded copy is
+    not made: one convolution with the convolution's own zero padding ``(top, left)`` gives
+    every output whose window does not cross the left or right edge, and the few columns
+    whose window wraps around (and the last row and column a stride-2 "SAME" padding adds
+    beyond the symmetric one) are convolved from narrow windows of the input
+    (:func:`_window`). In bf16 channels-last inference the copies cost as much as the
+    depthwise convolutions they fed (the Lite0 encoder runs 2× faster without them); in
+    training, channels-first, they cost nothing measurable, and the windows' backward is
+    slower there.
+    """
+    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad):
+        return _padded_conv2d(x, weight, bias, stride, groups)
+    k, s = weight.shape[-1], stride
+    h, w = x.shape[-2:]
+    top, _ = same_pad(h, k, s)
+    left, _ = same_pad(w, k, s)
+    h_out, w_out = -(-h // s), -(-w // s)
+
+    def part(r: tuple[int, int], c: tuple[int, int], layout: torch.memory_format) -> torch.Tensor:
+        """Output rows ``[r0, r1)``, columns ``[c0, c1)``: ``(B, Cout, r1 - r0, c1 - c0)``."""
+        win = _window(x, (r[0] * s - top, (r[1] - 1) * s - top + k), (c[0] * s - left, (c[1] - 1) * s - left + k))
+        return F.conv2d(win, weight, bias, s, 0, 1, groups).contiguous(memory_format=layout)
+
+    if h + 2 * top < k or w + 2 * left < k:  # too small for the symmetric padding: one window
+        return part((0, h_out), (0, w_out), _layout(x))
+    out = F.conv2d(x, weight, bias, s, (top, left), 1, groups)  # (B, Cout, h_main, w_main), h_main <= h_out
+    h_main, w_main = out.shape[-2:]
+    layout = _layout(out)
+    lo = min(-(-left // s), w_out)  # the first column whose window starts inside the input
+    hi = max(min((w - k + left) // s + 1, w_main), lo)  # the first one whose window wraps on the right
+    if h_main == h_out and w_main == w_out:  # stride 1 (and odd sizes): fix the edge columns in place
+        if lo > 0:
+            out[..., :lo] = part((0, h_out), (0, lo), layout)
+        if hi < w_out:
+            out[..., hi:] = part((0, h_out), (hi, w_out), layout)
+        return out
+    pieces = [part((0, h_out), (0, lo), layout)] if lo > 0 else []
+    if hi > lo:
+        mid = out[..., lo:hi]  # (B, Cout, h_main, hi - lo)
+        pieces.append(torch.cat([mid, part((h_main, h_out), (lo, hi), layout)], dim=-2) if h_main < h_out else mid)
+    if hi < w_out:
+        pieces.append(part((0, h_out), (hi, w_out), layout))
+    return torch.cat(pieces, dim=-1).contiguous(memory_format=layout)  # (B, Cout, h_out, w_out)
+
+
+def _padded_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: int,
+                   groups: int) -> torch.Tensor:
+    """:func:`same_wrap_conv2d` by its definition: pad a copy of the input, then convolve."""
+    k = weight.shape[-1]
+    top, bottom = same_pad(x.shape[-2], k, stride)
+    left, right = same_pad(x.shape[-1], k, stride)
+    if left == right:
+        x = wrap_pad_width(x, left)  # (B, C, H, W + 2 left)
+    else:  # the last `left` columns before, the first `right` after
+        x = torch.cat([x[..., x.shape[-1] - left:], x, x[..., :right]], dim=-1)  # (B, C, H, W + left + right)
+    x = F.pad(x, (0, 0, top, bottom))  # (B, C, H + top + bottom, W + left + right)
+    return F.conv2d(x, weight, bias, stride, 0, 1, groups)
+
+
 class SameWrapConv2d(nn.Conv2d):
-    """``nn.Conv2d`` with TensorFlow "SAME" padding: circular in width, zeros in height.
+    """``nn.Conv2d`` with TensorFlow "SAME" padding: circular in width, zeros in height
+    (:func:`same_wrap_conv2d`).
 
     ``(B, Cin, H, W) -> (B, Cout, ceil(H / s), ceil(W / s))``. At stride 1 and odd kernels
     this is the symmetric ``k // 2`` padding of :class:`~u2rle.model.backbone.WrapConv2d`.
@@ -117,15 +199,8 @@ class SameWrapConv2d(nn.Conv2d):
         super().__init__(in_c, out_c, kernel, stride=stride, padding=0, bias=False, groups=groups)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        k, s = self.kernel_size[0], self.stride[0]
-        top, bottom = same_pad(x.shape[-2], k, s)
-        left, right = same_pad(x.shape[-1], k, s)
-        if left == right:
-            x = wrap_pad_width(x, left)  # (B, C, H, W + 2 left)
-        else:  # the last `left` columns before, the first `right` after
-            x = torch.cat([x[..., x.shape[-1] - left:], x, x[..., :right]], dim=-1)  # (B, C, H, W + left + right)
-        x = F.pad(x, (0, 0, top, bottom))  # (B, C, H + top + bottom, W + left + right)
-        return self._conv_forward(x, self.weight, self.bias)  # a bias only once a BN is folded in
+        # a bias only once a batch norm is folded in
+        return same_wrap_conv2d(x, self.weight, self.bias, self.stride[0], self.groups)
 
 
 class MBConv(nn.Module):
