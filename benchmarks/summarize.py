@@ -79,6 +79,11 @@ HEADLINES = [
     ("predict_fusion_speedup/resnet50", "fp32 forward of one stage ({model}), reference arithmetic / batch norms "
      "folded + ReLU and adds fused (the default; outputs within {max_abs_diff:.0e})", "{:.2f}×"),
     ("predict_fusion_speedup/efficientnet-lite0", "the same, {model}", "{:.2f}×"),
+    ("predict_padding_speedup/efficientnet-lite0", "forward of one stage ({model}), fp32: its \"SAME\" wrap "
+     "convolutions padding a copy of their input / edge windows without the copy (the default; outputs within "
+     "{max_abs_diff:.0e})", "{:.2f}×"),
+    ("predict_padding_speedup/efficientnet-lite0/bf16", "the same in bf16, channels-last (outputs within "
+     "{max_abs_diff:.0e})", "{:.2f}×"),
     ("model_cost/gmac/resnet50-cphc-initial", "{model}, one stage at {input}", "{:.1f} GMAC"),
     ("serve_p95_latency_s", "served model (`mlflow models serve`), {clients} clients × {requests_per_client} real "
      "panoramas, p95 latency ({served_model}, load average {load})", "{:.2f} s"),

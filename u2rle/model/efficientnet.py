@@ -139,7 +139,7 @@ def same_wrap_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     slower there.
     """
     if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad):
-        return _padded_conv2d(x, weight, bias, stride, groups)
+        return same_wrap_conv2d_padded(x, weight, bias, stride, groups)
     k, s = weight.shape[-1], stride
     h, w = x.shape[-2:]
     top, _ = same_pad(h, k, s)
@@ -173,7 +173,7 @@ def same_wrap_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     return torch.cat(pieces, dim=-1).contiguous(memory_format=layout)  # (B, Cout, h_out, w_out)
 
 
-def _padded_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: int,
+def same_wrap_conv2d_padded(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: int,
                    groups: int) -> torch.Tensor:
     """:func:`same_wrap_conv2d` by its definition: pad a copy of the input, then convolve."""
     k = weight.shape[-1]
