@@ -27,7 +27,7 @@ from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-from common import environment  # noqa: E402
+from common import environment, portable  # noqa: E402
 
 
 def main() -> None:
@@ -78,7 +78,7 @@ def main() -> None:
         "name": "synthetic_render_real_appearance_panos_per_s" if args.appearance else "synthetic_render_panos_per_s",
         "value": round(1.0 / float(np.median(t)), 2),
         "unit": "panos/s",
-        "config": {
+        "config": portable({
             "width": args.width,
             "height": args.width // 2,
             "renders": args.n,
@@ -102,7 +102,7 @@ def main() -> None:
             "numpy": np.__version__,
             "machine": platform.machine(),
             "processor": platform.processor() or platform.platform(),
-        },
+        }),  # no machine's paths (the appearance source)
     }
     record["env"] = environment()  # commit, CPU and flags, torch, threads, load
     text = json.dumps(record)
