@@ -85,6 +85,8 @@ def cases(quick: bool, horizonnet: str | None = None, hn_python: str | None = No
         # what folding + fusion buys in fp32
         ("profile", ["profile_predict.py", "--repeats", "3" if quick else "5",
                      "--doc", str(ROOT / "docs" / "speed.md")], False),
+        # `u2rle predict` end to end with the Lite convolutions' padded copies against without
+        ("predict_padding", ["bench_padding.py", "--rounds", "2" if quick else "3"], False),
         # the GPU recipe: measured on CUDA, "not measured" records elsewhere
         ("gpu_check", ["gpu_check.py"], False),
     ]
