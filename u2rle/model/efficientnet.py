@@ -133,10 +133,9 @@ def same_wrap_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     every output whose window does not cross the left or right edge, and the few columns
     whose window wraps around (and the last row and column a stride-2 "SAME" padding adds
     beyond the symmetric one) are convolved from narrow windows of the input
-    (:func:`_window`). The copy is memory traffic: without it one Lite0 stage's forward
-    runs 1.08× faster in fp32 and 1.11× in bf16 channels-last on a quiet 2-core host, and
-    up to 2× where other processes share the memory (docs/speed.md). In training,
-    channels-first, the copy costs nothing measurable, and the windows' backward is slower.
+    (:func:`_window`). Without the copy `u2rle predict` with Lite0 runs 1.3× faster in fp32
+    and 1.6× in bf16 channels-last (docs/speed.md). In training, channels-first, the copy
+    costs nothing measurable, and the windows' backward is slower.
     """
     if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad):
         return same_wrap_conv2d_padded(x, weight, bias, stride, groups)
